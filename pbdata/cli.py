@@ -1,0 +1,126 @@
+"""`pbdata` command line: generate, info, validate (view and import-scans join later).
+
+Entry points only wire parts together; the work lives in pbdata's modules.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from pbdata.errors import PbdataError
+
+SCALES = ("smoke", "paper", "large")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pbdata", description="PileBelief transition data: generate, inspect, validate.")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    info = sub.add_parser("info", help="summarise a store: counts, schema version, content hash")
+    info.add_argument("store", help="path of a pbdata zarr store")
+    info.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+    val = sub.add_parser("validate", help="check a store fully; exit 0, or print one line per problem and exit 1")
+    val.add_argument("store", help="path of a pbdata zarr store")
+
+    gen = sub.add_parser("generate", help="generate transition data into a new store")
+    gsub = gen.add_subparsers(dest="generator", required=True, metavar="GENERATOR")
+    ms = gsub.add_parser("minislope", help="MiniSlope 2.5D excavation simulator panels (paper Sec. 5.1)")
+    from pbdata.generators.minislope.panels import PANELS
+
+    ms.add_argument("--panel", required=True, choices=sorted(PANELS), help="which controlled panel to generate")
+    _common_generate_flags(ms)
+    return p
+
+
+def _common_generate_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", required=True, help="path of the zarr store to write")
+    p.add_argument("--scale", choices=SCALES, default="smoke", help="smoke (seconds), paper (paper sizes), large (10x)")
+    p.add_argument("--seed", type=int, default=0, help="generation seed (same seed -> same content hash)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--resume", action="store_true", help="continue an interrupted store made with the same flags")
+    mode.add_argument("--overwrite", action="store_true", help="replace an existing pbdata store at --out")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _summary(store) -> dict:
+    idx = store.index()
+    valid = idx["valid"].astype(bool)
+    by = lambda col: {str(k): int(v) for k, v in idx.groupby(col).size().items()}  # noqa: E731
+    return {
+        "path": str(store.path),
+        "schema_version": store.meta["schema_version"],
+        "generator": store.meta["generator"],
+        "code_version": store.meta["code_version"],
+        "content_hash": store.content_hash,
+        "records": store.n_records,
+        "episodes": store.n_episodes,
+        "valid": int(valid.sum()),
+        "invalid": int((~valid).sum()),
+        "failure_reasons": {str(k): int(v) for k, v in idx.loc[~valid, "failure_reason"].value_counts().items()},
+        "by_material_group": by("material_group"),
+        "by_source": by("source"),
+        "by_scenario": by("scenario"),
+        "segments_by_source": {str(k): int(v) for k, v in idx.groupby("source")["episode_id"].nunique().items()},
+        "hidden_fields": store.hidden_fields,
+    }
+
+
+def _print_summary(s: dict) -> None:
+    print(f"store           {s['path']}")
+    print(f"schema version  {s['schema_version']}   generator {s['generator']}   code {s['code_version']}")
+    print(f"content hash    {s['content_hash']}")
+    print(f"records         {s['records']} in {s['episodes']} segments: {s['valid']} valid, {s['invalid']} invalid")
+    for reason, n in s["failure_reasons"].items():
+        print(f"  invalid: {reason:<22} {n}")
+    for title, key in (("material group", "by_material_group"), ("source", "by_source"), ("scenario", "by_scenario")):
+        print(f"by {title}:")
+        for k, n in s[key].items():
+            print(f"  {k:<24} {n}")
+    print(f"hidden fields   {', '.join(s['hidden_fields']) or '-'}")
+
+
+def _run(args: argparse.Namespace) -> int:
+    from pbdata.store import Store
+
+    if args.command == "info":
+        summary = _summary(Store.open(args.store))
+        print(json.dumps(summary, indent=2)) if args.json else _print_summary(summary)
+        return 0
+    if args.command == "validate":
+        problems = Store.open(args.store).validate()
+        for line in problems:
+            print(line)
+        if not problems:
+            print(f"{args.store}: ok")
+        return 1 if problems else 0
+    if args.command == "generate":
+        from pbdata import generate
+
+        mode = "resume" if args.resume else "overwrite" if args.overwrite else "create"
+        if args.generator == "minislope":
+            from pbdata.generators.minislope.panels import plan
+
+            p = plan(args.panel, scale=args.scale, seed=args.seed)
+        store = generate.run(p, args.out, mode=mode, progress=not args.no_progress)
+        print(f"{args.out}: {store.n_records} records, {store.n_episodes} segments, hash {store.content_hash[:16]}")
+        return 0
+    raise AssertionError(args.command)  # argparse rejects unknown commands
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return _run(args)
+    except PbdataError as e:
+        print(f"pbdata: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("pbdata: interrupted; rerun with --resume to continue", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+PANELS = ("sequential", "ablation", "tiles", "rollout", "decision", "revisit", "ambiguity")

@@ -1,0 +1,555 @@
+"""Zarr v3 transition store with batch commits, crash safety and a content hash.
+
+Layout::
+
+    STORE.zarr/
+    ├── zarr.json              root attrs["pilebelief"]: format, schema_version, generator,
+    │                          config, code_version, grid, fields, hidden_fields,
+    │                          committed {records, episodes}, content_hash
+    ├── records/<field>/       (N, *shape) one array per data field of pbdata.schema
+    ├── hidden/<field>/        (N, ...) simulator state that models never receive
+    └── episodes/
+        ├── start/             (E,) int64 first record number of each episode
+        └── digest/            (E, 32) uint8 sha256 of each episode's data + hidden content
+
+Commit protocol. ``append`` takes whole episodes: it grows every array and writes the new
+records, then rewrites the root ``zarr.json`` with the new committed counts and hash. Zarr's
+LocalStore writes every key through a temporary file and an atomic rename, so each shard and
+each metadata document is either old or new, never half-written. Readers use only the first
+``committed.records`` records; a writer killed mid-batch leaves a longer, uncommitted tail that
+readers ignore and ``resume`` cuts off. Each array is sharded along the record axis (1024
+records a shard, 64 a chunk): a single writer process (held by a file lock) owns every shard,
+as zarr's guidance on sharding requires, because a partial shard write rewrites the whole shard.
+
+The content hash is sha256 over the schema version and the per-episode digests, so it covers
+all data (not timestamps or config) and is independent of how episodes were batched.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import uuid
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import zarr
+from zarr.codecs import ZstdCodec
+
+from pbdata.errors import SchemaError, StoreError
+from pbdata.schema import (
+    FIELD_BY_NAME,
+    OUTCOME_NAMES,
+    REQUIRED_FIELDS,
+    SCALAR_FIELDS,
+    SCHEMA_VERSION,
+    CropGrid,
+    Episode,
+    check_array,
+    nan_problems,
+)
+
+FORMAT = "pilebelief-store"
+RECORD_CHUNK = 64
+RECORD_SHARD = 1024
+_LOCK = ".writer.lock"
+_MODES = ("create", "resume", "overwrite")
+
+
+def code_version() -> str:
+    """Package version plus the git commit of the source tree when available."""
+    from pbdata import __version__
+
+    try:
+        sha = subprocess.run(
+            ["git", "rev-parse", "--short=12", "HEAD"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        sha = ""
+    return f"{__version__}+g{sha}" if sha else __version__
+
+
+def _canonical(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"))
+
+
+def episode_digest(data: Mapping[str, np.ndarray], hidden: Mapping[str, np.ndarray]) -> bytes:
+    """sha256 of one episode's columns (names, dtypes, shapes and bytes), fields sorted."""
+    h = hashlib.sha256()
+    items = [(f"records/{n}", a) for n, a in data.items()]
+    items += [(f"hidden/{n}", a) for n, a in hidden.items()]
+    for name, a in sorted(items, key=lambda t: t[0]):
+        h.update(name.encode())
+        if a.dtype == object:
+            h.update(b"str" + repr(a.shape).encode())
+            for s in a.ravel():
+                b = s.encode("utf-8")
+                h.update(len(b).to_bytes(8, "little") + b)
+        else:
+            a = np.ascontiguousarray(a)
+            h.update(a.dtype.str.encode() + repr(a.shape).encode())
+            h.update(a.tobytes())
+    return h.digest()
+
+
+def content_hash(digests: Iterable[bytes]) -> str:
+    h = hashlib.sha256(f"{FORMAT}/{SCHEMA_VERSION}".encode())
+    for d in digests:
+        h.update(bytes(d))
+    return h.hexdigest()
+
+
+def _plain(a) -> np.ndarray:
+    """numpy array with text as Python str objects (zarr returns numpy StringDType)."""
+    a = np.asarray(a)
+    return a.astype(object) if a.dtype.kind in "TU" else a
+
+
+def _is_store(path: Path) -> bool:
+    meta = path / "zarr.json"
+    if not meta.is_file():
+        return False
+    try:
+        doc = json.loads(meta.read_text())
+    except (OSError, ValueError):
+        return False
+    return FORMAT == doc.get("attributes", {}).get("pilebelief", {}).get("format")
+
+
+class Store:
+    """A transition store. ``Store.open`` reads; ``Store.create`` returns a writer."""
+
+    def __init__(self, path: Path, group: zarr.Group, meta: dict, writable: bool, lock=None):
+        self.path = path
+        self._group = group
+        self.meta = meta
+        self.writable = writable
+        self._lock = lock
+        self._arrays: dict[str, zarr.Array] = {}
+
+    # ------------------------------------------------------------------ opening
+    @classmethod
+    def open(cls, path: str | os.PathLike) -> Store:
+        """Open a committed store read-only; raise StoreError naming what is wrong."""
+        path = Path(path)
+        if not path.exists():
+            raise StoreError(f"{path}: no such store; create it with `pbdata generate ... --out {path}`")
+        if not (path / "zarr.json").is_file():
+            raise StoreError(f"{path}: not a zarr v3 store (no zarr.json); pass a pbdata store path")
+        try:
+            group = zarr.open_group(zarr.storage.LocalStore(path, read_only=True), mode="r")
+        except Exception as e:  # zarr raises several types for bad metadata
+            raise StoreError(f"{path}: unreadable zarr metadata ({type(e).__name__}); regenerate the store") from e
+        meta = dict(group.attrs.get("pilebelief") or {})
+        if meta.get("format") != FORMAT:
+            raise StoreError(f"{path}: a zarr store but not a pbdata store (no pilebelief attributes)")
+        version = meta.get("schema_version")
+        if version != SCHEMA_VERSION:
+            raise StoreError(
+                f"{path}: schema version {version}, this pbdata reads {SCHEMA_VERSION}; "
+                "regenerate the store with this version (or use the pbdata release that wrote it)"
+            )
+        store = cls(path, group, meta, writable=False)
+        store._check_structure()
+        return store
+
+    def _array(self, key: str) -> zarr.Array:
+        if key not in self._arrays:
+            try:
+                self._arrays[key] = self._group[key]
+            except KeyError as e:
+                raise StoreError(f"{self.path}: array '{key}' is missing; regenerate the store") from e
+            except Exception as e:
+                raise StoreError(f"{self.path}: array '{key}' has unreadable metadata; regenerate the store") from e
+        return self._arrays[key]
+
+    def _check_structure(self) -> None:
+        """Shapes, dtypes and chunk presence of every array over the committed range."""
+        n, e = self.n_records, self.n_episodes
+        expected = {f"records/{name}": self._spec(name) for name in self.meta["fields"]}
+        for name, (dtype, shape) in self.meta["hidden_fields"].items():
+            expected[f"hidden/{name}"] = (np.dtype(dtype), tuple(shape))
+        for key, (dtype, shape) in expected.items():
+            self._check_array(key, dtype, shape, n)
+        self._check_array("episodes/start", np.dtype("int64"), (), e)
+        self._check_array("episodes/digest", np.dtype("uint8"), (32,), e)
+
+    def _spec(self, name: str) -> tuple[np.dtype, tuple[int, ...]]:
+        f = FIELD_BY_NAME[name]
+        return f.np_dtype, f.shape
+
+    def _check_array(self, key: str, dtype: np.dtype, shape: tuple[int, ...], n: int) -> None:
+        a = self._array(key)
+        have_dtype = np.dtype(object) if a.dtype.kind in "OUT" else a.dtype
+        if have_dtype != dtype:
+            raise StoreError(f"{self.path}: array '{key}' has dtype {a.dtype}, schema says {dtype}; regenerate the store")
+        if tuple(a.shape[1:]) != tuple(shape):
+            raise StoreError(
+                f"{self.path}: array '{key}' has record shape {tuple(a.shape[1:])}, schema says {tuple(shape)}; "
+                "regenerate the store"
+            )
+        if a.shape[0] < n:
+            raise StoreError(
+                f"{self.path}: array '{key}' holds {a.shape[0]} records but {n} are committed; "
+                "the store is truncated, regenerate it"
+            )
+        for shard in range(-(-n // RECORD_SHARD)):
+            chunk = self.path / key / "c" / str(shard) / "/".join(["0"] * len(shape))
+            chunk = Path(str(chunk).rstrip("/"))
+            if not chunk.is_file():
+                raise StoreError(
+                    f"{self.path}: array '{key}' is missing chunk file {chunk.relative_to(self.path)}; "
+                    "the store is damaged, regenerate it (or `pbdata generate ... --resume` from a good copy)"
+                )
+
+    # ----------------------------------------------------------------- creating
+    @classmethod
+    def create(
+        cls,
+        path: str | os.PathLike,
+        *,
+        generator: str,
+        config: Mapping[str, Any],
+        optional_fields: Sequence[str] = (),
+        hidden_fields: Mapping[str, tuple[str, Sequence[int]]] | None = None,
+        grid: CropGrid | None = None,
+        mode: str = "create",
+    ) -> Store:
+        """Create (or resume, or overwrite) a store and return it open for appending.
+
+        mode: ``create`` refuses an existing path; ``resume`` reopens a store made with the
+        same generator, config and fields and cuts off any uncommitted tail; ``overwrite``
+        replaces an existing pbdata store (never a directory that is not one).
+        """
+        if mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+        path = Path(path)
+        grid = grid or CropGrid()
+        fields = list(REQUIRED_FIELDS) + sorted(optional_fields)
+        for name in optional_fields:
+            if name not in FIELD_BY_NAME or FIELD_BY_NAME[name].required:
+                raise SchemaError(f"optional field '{name}' is not an optional schema field")
+        hidden = {k: [np.dtype(d).str, list(s)] for k, (d, s) in sorted((hidden_fields or {}).items())}
+        meta = {
+            "format": FORMAT,
+            "schema_version": SCHEMA_VERSION,
+            "generator": generator,
+            "config": json.loads(_canonical(config)),
+            "code_version": code_version(),
+            "grid": grid.to_dict(),
+            "fields": fields,
+            "hidden_fields": hidden,
+            "committed": {"records": 0, "episodes": 0, "units": 0},
+            "content_hash": content_hash([]),
+        }
+        if path.exists():
+            if mode == "create":
+                raise StoreError(f"{path}: already exists; pass --resume to continue it or --overwrite to replace it")
+            if not _is_store(path):
+                raise StoreError(f"{path}: exists and is not a pbdata store; refusing to touch it, choose another --out")
+            if mode == "resume":
+                return cls._resume(path, meta)
+            lock = cls._acquire(path)
+            shutil.rmtree(path)
+            lock.close()
+        return cls._fresh(path, meta)
+
+    @staticmethod
+    def _acquire(path: Path):
+        f = open(path / _LOCK, "a+")
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.close()
+            raise StoreError(f"{path}: another process is writing this store; wait for it or stop it") from None
+        return f
+
+    @classmethod
+    def _fresh(cls, path: Path, meta: dict) -> Store:
+        # Build in a sibling directory and rename: a crash during creation leaves no store.
+        tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.partial")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        group = zarr.open_group(zarr.storage.LocalStore(tmp), mode="w", zarr_format=3)
+        for name in meta["fields"]:
+            dtype, shape = FIELD_BY_NAME[name].np_dtype, FIELD_BY_NAME[name].shape
+            cls._new_array(group, f"records/{name}", str if dtype.kind == "O" else dtype, shape)
+        for name, (dtype, shape) in meta["hidden_fields"].items():
+            cls._new_array(group, f"hidden/{name}", np.dtype(dtype), tuple(shape))
+        cls._new_array(group, "episodes/start", np.dtype("int64"), ())
+        cls._new_array(group, "episodes/digest", np.dtype("uint8"), (32,))
+        group.attrs["pilebelief"] = meta
+        os.rename(tmp, path)
+        lock = cls._acquire(path)
+        group = zarr.open_group(zarr.storage.LocalStore(path), mode="r+")
+        return cls(path, group, meta, writable=True, lock=lock)
+
+    @staticmethod
+    def _new_array(group: zarr.Group, key: str, dtype, shape: tuple[int, ...]) -> None:
+        group.create_array(
+            key,
+            shape=(0, *shape),
+            dtype=dtype,
+            chunks=(RECORD_CHUNK, *shape),
+            shards=(RECORD_SHARD, *shape),
+            compressors=ZstdCodec(level=3),
+        )
+
+    @classmethod
+    def _resume(cls, path: Path, meta: dict) -> Store:
+        lock = cls._acquire(path)
+        try:
+            old = cls.open(path)
+        except StoreError:
+            lock.close()
+            raise
+        for key in ("generator", "config", "fields", "hidden_fields", "grid"):
+            if _canonical(old.meta[key]) != _canonical(meta[key]):
+                lock.close()
+                raise StoreError(
+                    f"{path}: was made with a different {key}; rerun with the original flags, "
+                    "or pass --overwrite to replace it"
+                )
+        for p in path.rglob("*.partial"):  # temp files of a write killed mid-rename
+            p.unlink()
+        group = zarr.open_group(zarr.storage.LocalStore(path), mode="r+")
+        store = cls(path, group, old.meta, writable=True, lock=lock)
+        store._truncate_tail()
+        return store
+
+    def _truncate_tail(self) -> None:
+        n, e = self.n_records, self.n_episodes
+        for key in self._all_keys():
+            a = self._array(key)
+            keep = e if key.startswith("episodes/") else n
+            if a.shape[0] != keep:
+                a.resize((keep, *a.shape[1:]))
+
+    def _all_keys(self) -> list[str]:
+        keys = [f"records/{n}" for n in self.meta["fields"]]
+        keys += [f"hidden/{n}" for n in self.meta["hidden_fields"]]
+        return keys + ["episodes/start", "episodes/digest"]
+
+    def close(self) -> None:
+        if self._lock is not None:
+            self._lock.close()
+            self._lock = None
+        self.writable = False
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ writing
+    def append(self, episodes: Sequence[Episode], units_done: int | None = None) -> None:
+        """Write whole episodes and commit them as one batch.
+
+        ``units_done`` records a generator's progress in the same atomic commit.
+        """
+        if not self.writable:
+            raise StoreError(f"{self.path}: opened read-only; use Store.create(..., mode='resume') to append")
+        if not episodes:
+            return
+        data_cols, hidden_cols, digests, lengths = {}, {}, [], []
+        last_id = self._last_episode_id()
+        for ep in episodes:
+            data, hidden = ep.columns()
+            self._check_episode_fields(data, hidden)
+            eid = int(data["episode_id"][0])
+            if last_id is not None and eid <= last_id:
+                raise SchemaError(f"field 'episode_id': expected > {last_id} (increasing, unique), got {eid}")
+            last_id = eid
+            digests.append(np.frombuffer(episode_digest(data, hidden), dtype=np.uint8))
+            lengths.append(len(ep))
+            for n, a in data.items():
+                data_cols.setdefault(n, []).append(a)
+            for n, a in hidden.items():
+                hidden_cols.setdefault(n, []).append(a)
+        n0, e0 = self.n_records, self.n_episodes
+        n_new = sum(lengths)
+        starts = n0 + np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+        writes = {f"records/{n}": np.concatenate(v) for n, v in data_cols.items()}
+        writes |= {f"hidden/{n}": np.concatenate(v) for n, v in hidden_cols.items()}
+        # Every shard must exist on disk, even all-fill ones, so a missing file means damage.
+        with zarr.config.set({"array.write_empty_chunks": True}):
+            for key, a in writes.items():
+                self._write(key, n0, a)
+            self._write("episodes/start", e0, starts)
+            self._write("episodes/digest", e0, np.stack(digests))
+        all_digests = np.concatenate([self.read_digests(), np.stack(digests)])
+        meta = dict(self.meta)
+        meta["committed"] = {
+            "records": n0 + n_new,
+            "episodes": e0 + len(episodes),
+            "units": self.units_done if units_done is None else int(units_done),
+        }
+        meta["content_hash"] = content_hash(all_digests)
+        self._group.attrs["pilebelief"] = meta  # the commit point: one atomic zarr.json rename
+        self.meta = meta
+
+    def _check_episode_fields(self, data: Mapping, hidden: Mapping) -> None:
+        if set(data) != set(self.meta["fields"]):
+            extra = sorted(set(data) - set(self.meta["fields"]))
+            missing = sorted(set(self.meta["fields"]) - set(data))
+            raise SchemaError(f"episode fields do not match the store: missing {missing}, extra {extra}")
+        declared = self.meta["hidden_fields"]
+        if set(hidden) != set(declared):
+            raise SchemaError(f"hidden fields {sorted(hidden)} do not match the store's {sorted(declared)}")
+        for n, a in hidden.items():
+            dtype, shape = declared[n]
+            if a.shape[1:] != tuple(shape) or a.dtype.kind != np.dtype(dtype).kind:
+                raise SchemaError(
+                    f"hidden field '{n}': expected {np.dtype(dtype)} {tuple(shape)}, got {a.dtype} {a.shape[1:]}"
+                )
+            hidden[n] = a.astype(np.dtype(dtype), copy=False)
+
+    def _write(self, key: str, start: int, values: np.ndarray) -> None:
+        a = self._array(key)
+        stop = start + len(values)
+        if a.shape[0] != start:
+            a.resize((start, *a.shape[1:]))
+        a.resize((stop, *a.shape[1:]))
+        a[start:stop] = values
+
+    def _last_episode_id(self) -> int | None:
+        e = self.n_episodes
+        if e == 0:
+            return None
+        first = int(self._array("episodes/start")[e - 1])
+        return int(self._array("records/episode_id")[first])
+
+    # ------------------------------------------------------------------ reading
+    @property
+    def n_records(self) -> int:
+        return int(self.meta["committed"]["records"])
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.meta["committed"]["episodes"])
+
+    @property
+    def units_done(self) -> int:
+        """Generator work units committed so far (see pbdata.generate)."""
+        return int(self.meta["committed"].get("units", 0))
+
+    @property
+    def content_hash(self) -> str:
+        return self.meta["content_hash"]
+
+    @property
+    def config(self) -> dict:
+        return self.meta["config"]
+
+    @property
+    def fields(self) -> list[str]:
+        return list(self.meta["fields"])
+
+    @property
+    def hidden_fields(self) -> list[str]:
+        return list(self.meta["hidden_fields"])
+
+    @property
+    def grid(self) -> CropGrid:
+        return CropGrid.from_dict(self.meta["grid"])
+
+    def read(self, name: str, sel: slice | Sequence[int] | np.ndarray = slice(None)) -> np.ndarray:
+        """Read committed records of data field ``name``; ``sel`` is a slice or record numbers."""
+        if name not in self.meta["fields"]:
+            raise StoreError(f"{self.path}: no data field '{name}'; fields: {', '.join(self.meta['fields'])}")
+        return self._read(f"records/{name}", sel, self.n_records)
+
+    def read_hidden(self, name: str, sel: slice | Sequence[int] | np.ndarray = slice(None)) -> np.ndarray:
+        """Read simulator state models never receive (kept apart in ``hidden/``)."""
+        if name not in self.meta["hidden_fields"]:
+            raise StoreError(f"{self.path}: no hidden field '{name}'; hidden: {', '.join(self.meta['hidden_fields'])}")
+        return self._read(f"hidden/{name}", sel, self.n_records)
+
+    def read_digests(self) -> np.ndarray:
+        return self._read("episodes/digest", slice(None), self.n_episodes)
+
+    def episode_starts(self) -> np.ndarray:
+        """(E + 1,) record numbers where episodes start, with n_records appended."""
+        return np.append(self._read("episodes/start", slice(None), self.n_episodes), self.n_records)
+
+    def _read(self, key: str, sel, n: int) -> np.ndarray:
+        a = self._array(key)
+        try:
+            if isinstance(sel, slice):
+                start, stop, step = sel.indices(n)
+                return _plain(a[start:stop:step])
+            idx = np.asarray(sel, dtype=np.int64)
+            if idx.size and (idx.min() < 0 or idx.max() >= n):
+                raise StoreError(f"{self.path}: record numbers must be in [0, {n}), got {idx.min()}..{idx.max()}")
+            if idx.size == 0:
+                return _plain(a[0:0])
+            return _plain(a.get_orthogonal_selection((idx,) + (slice(None),) * (a.ndim - 1)))
+        except StoreError:
+            raise
+        except Exception as e:
+            raise StoreError(
+                f"{self.path}: array '{key}' could not be decoded ({type(e).__name__}: {e}); "
+                "a chunk is truncated or corrupt, regenerate the store"
+            ) from e
+
+    def index(self) -> pd.DataFrame:
+        """Scalar fields and outcome components of all committed records, one row each."""
+        cols = {n: self.read(n) for n in SCALAR_FIELDS if n in self.meta["fields"]}
+        outcome = self.read("outcome")
+        for j, n in enumerate(OUTCOME_NAMES):
+            cols[n] = outcome[:, j]
+        df = pd.DataFrame(cols)
+        df.index.name = "record"
+        return df
+
+    # --------------------------------------------------------------- validation
+    def validate(self) -> list[str]:
+        """Full check: decode everything, schema, NaN policies, episode structure, hashes."""
+        problems: list[str] = []
+        n = self.n_records
+        cols: dict[str, np.ndarray] = {}
+        for name in self.meta["fields"]:
+            try:
+                cols[name] = check_array(FIELD_BY_NAME[name], self.read(name), (n,))
+            except (StoreError, SchemaError) as e:
+                problems.append(str(e))
+        hidden: dict[str, np.ndarray] = {}
+        for name in self.meta["hidden_fields"]:
+            try:
+                hidden[name] = self.read_hidden(name)
+            except StoreError as e:
+                problems.append(str(e))
+        try:
+            starts = self.episode_starts()
+            stored = self.read_digests()
+        except StoreError as e:
+            return problems + [str(e)]
+        if problems:
+            return problems
+        problems += nan_problems(cols)
+        if np.any(np.diff(starts) <= 0) or starts[0] != 0:
+            return problems + [f"{self.path}: episodes/start is not increasing from 0; regenerate the store"]
+        for e in range(self.n_episodes):
+            lo, hi = starts[e], starts[e + 1]
+            eid = int(cols["episode_id"][lo])
+            if not np.array_equal(cols["scoop_index"][lo:hi], np.arange(1, hi - lo + 1)):
+                problems.append(f"episode {eid}: scoop_index is not 1..{hi - lo}")
+            if np.any(cols["episode_id"][lo:hi] != eid):
+                problems.append(f"episode {eid}: records {lo}..{hi - 1} carry several episode ids")
+            d = episode_digest({k: v[lo:hi] for k, v in cols.items()}, {k: v[lo:hi] for k, v in hidden.items()})
+            if d != bytes(stored[e]):
+                problems.append(f"episode {eid}: content does not match its digest (records {lo}..{hi - 1} changed)")
+        if content_hash(stored) != self.content_hash:
+            problems.append(f"{self.path}: content_hash attribute does not match the episode digests")
+        return problems

@@ -1,0 +1,41 @@
+"""Shared test helpers: random but schema-valid episodes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pbdata.schema import CROP_SHAPE, Episode, Record
+
+
+def make_record(rng: np.random.Generator, episode_id: int, t: int, *, source="test", scenario="unit",
+                scene_seed=0, material_group=1400, valid=True, matched_group=-1) -> Record:
+    pre = rng.normal(1.0, 0.3, CROP_SHAPE).astype(np.float32)
+    pre_valid = rng.random(CROP_SHAPE) > 0.1
+    post_valid = pre_valid & (rng.random(CROP_SHAPE) > 0.05)
+    pre = np.where(pre_valid, pre, np.nan).astype(np.float32)
+    post = np.where(post_valid, pre - rng.random(CROP_SHAPE).astype(np.float32) * 0.1, np.nan).astype(np.float32)
+    heading = rng.uniform(-np.pi, np.pi)
+    x, y = rng.uniform(5, 25, 2)
+    action = np.array([np.sin(heading), np.cos(heading), 2.0, 0.4, 1.0, 30.0, x, y], np.float32)
+    outcome = rng.random(4).astype(np.float32) if valid else np.full(4, np.nan, np.float32)
+    return Record(
+        dict(episode_id=episode_id, scoop_index=t, source=source, scenario=scenario, scene_seed=scene_seed,
+             material_group=material_group, collection="w1", matched_group=matched_group,
+             pre_height_m=pre, post_height_m=post, pre_valid=pre_valid, post_valid=post_valid,
+             action_to_world=np.array([x, y, heading]), action=action, outcome=outcome,
+             outcome_measured=np.ones(4, bool), valid=valid, failure_reason="" if valid else "incomplete_retreat"),
+        hidden={"repose_deg": np.float64(rng.uniform(28, 40)), "support_m": rng.random(CROP_SHAPE)},
+    )
+
+
+HIDDEN = {"repose_deg": ("float64", ()), "support_m": ("float64", CROP_SHAPE)}
+
+
+def make_episode(rng: np.random.Generator, episode_id: int, n: int, invalid: tuple[int, ...] = (), **kw) -> Episode:
+    return Episode([make_record(rng, episode_id, t, valid=t not in invalid, **kw) for t in range(1, n + 1)])
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(0)

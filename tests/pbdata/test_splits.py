@@ -1,0 +1,119 @@
+"""Splits, material folds, history windows (App. C.3), leakage, training-only statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import HIDDEN, make_episode
+
+from pbdata import splits
+from pbdata.dataset import TransitionView
+from pbdata.store import Store
+
+
+@pytest.fixture
+def store(tmp_path):
+    rng = np.random.default_rng(1)
+    eps, eid = [], 0
+    for seed in range(12):
+        for _rep in range(2):  # two segments share each scene seed
+            eps.append(make_episode(rng, eid, 8, invalid=(6,) if eid == 3 else (),
+                                    scene_seed=seed, material_group=[1400, 1475, 1550][seed % 3],
+                                    source=f"src{seed % 2}"))
+            eid += 1
+    with Store.create(tmp_path / "s.zarr", generator="test", config={}, hidden_fields=HIDDEN) as s:
+        s.append(eps)
+    return Store.open(tmp_path / "s.zarr")
+
+
+@pytest.mark.parametrize(
+    "t, first, recent",
+    [(1, [], []), (2, [1], [1]), (3, [1, 2], [1, 2]), (4, [1, 2, 3], [1, 2, 3]),
+     (5, [1, 2, 3], [2, 3, 4]), (6, [1, 2, 3], [3, 4, 5]), (7, [1, 2, 3], [4, 5, 6]), (8, [1, 2, 3], [5, 6, 7])],
+)
+def test_windows_match_appendix_c(t, first, recent):
+    """H_first = {1..min(3,t-1)}, H_recent = {max(1,t-3)..t-1}; they coincide at t = 4."""
+    assert splits.window(t, "first") == first
+    assert splits.window(t, "recent") == recent
+    assert splits.window(t, "all") == list(range(1, t))
+
+
+def test_segment_split_keeps_groups_whole_and_is_deterministic(store):
+    """No (source, scenario, scene_seed) group straddles splits; same seed, same split."""
+    idx = store.index()
+    split = splits.segment_split(idx, seed=3)
+    splits.check_grouping(idx, split)
+    assert set(split) == {"train", "dev", "test"}
+    np.testing.assert_array_equal(split, splits.segment_split(idx, seed=3))
+    assert not np.array_equal(split, splits.segment_split(idx, seed=4))
+    frac = (split == "train").mean()
+    assert 0.55 < frac < 0.85
+
+
+def test_check_grouping_rejects_a_straddling_split(store):
+    """A split that separates the two segments of one scene seed is refused."""
+    idx = store.index()
+    split = np.where(idx["episode_id"] == 0, "train", "test")
+    with pytest.raises(ValueError, match="straddles"):
+        splits.check_grouping(idx, split)
+
+
+def test_material_folds_hold_out_each_group_entirely(store):
+    """Leave-one-material-group-out: test = all of one group, train = the rest."""
+    idx = store.index()
+    folds = splits.material_folds(idx)
+    assert [f.held_out for f in folds] == [1400, 1475, 1550]
+    for f in folds:
+        assert set(idx.loc[f.test, "material_group"]) == {f.held_out}
+        assert f.held_out not in set(idx.loc[f.train, "material_group"])
+        assert len(f.train) + len(f.test) == len(idx)
+
+
+@pytest.mark.parametrize("kind", ["first", "recent", "all"])
+def test_history_is_causal_valid_and_within_segment(store, kind):
+    """A history never holds its target, a later event, an invalid event or another segment."""
+    idx = store.index()
+    targets = np.arange(len(idx))
+    hist = splits.history(idx, targets, kind, k=3)
+    for r, row in zip(targets, hist):
+        h = row[row >= 0]
+        assert r not in h
+        assert (idx.loc[h, "episode_id"] == idx.loc[r, "episode_id"]).all()
+        assert (idx.loc[h, "scoop_index"] < idx.loc[r, "scoop_index"]).all()
+        assert idx.loc[h, "valid"].all()
+        assert np.all(np.diff(idx.loc[h, "scoop_index"].to_numpy()) > 0)
+    # episode 3 has scoop 6 invalid: recent window of scoop 8 = {5, 6, 7} -> {5, 7}
+    r8 = int(idx.index[(idx.episode_id == 3) & (idx.scoop_index == 8)][0])
+    got = splits.history(idx, [r8], "recent")[0]
+    assert list(idx.loc[got[got >= 0], "scoop_index"]) == [5, 7]
+
+
+def test_view_history_tensors_and_no_future_leakage(store, tmp_path):
+    """The view's history comes from earlier events only: changing a later outcome changes nothing."""
+    view = TransitionView(store, window="recent", k=3)
+    b = view.batch(np.arange(len(view)))
+    assert b["height_m"].shape == (len(view), 33, 25)
+    assert b["hist_deformation_m"].shape == (len(view), 3, 33, 25)
+    assert b["hist_outcome"].shape == (len(view), 3, 4)
+    first = b["scoop_index"] == 1
+    assert not b["hist_mask"][first].any()
+    assert b["hist_mask"][b["scoop_index"] == 5].all()
+    # the history outcomes equal the stored outcomes of the chosen records
+    row = int(np.argmax(b["scoop_index"] == 5))
+    hist_records = view.history[row]
+    np.testing.assert_array_equal(b["hist_outcome"][row], store.read("outcome", hist_records))
+    # targets are never their own inputs: target outcome differs from all history outcomes
+    assert not any(np.array_equal(b["target_outcome"][row], h) for h in b["hist_outcome"][row])
+
+
+def test_normalisation_uses_training_records_only(store):
+    """Statistics change when only dev/test outcomes change, never otherwise."""
+    idx = store.index()
+    split = splits.segment_split(idx, seed=0)
+    train = idx.index[split == "train"]
+    stats = splits.normalisation_stats(idx, train)
+    idx2 = idx.copy()
+    idx2.loc[split != "train", "bucket_volume_m3"] = 1e6
+    assert splits.normalisation_stats(idx2, train) == stats
+    idx2.loc[train[:5], "bucket_volume_m3"] = 1e6
+    assert splits.normalisation_stats(idx2, train) != stats
