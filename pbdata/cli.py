@@ -42,7 +42,16 @@ def _common_generate_flags(p: argparse.ArgumentParser) -> None:
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true", help="continue an interrupted store made with the same flags")
     mode.add_argument("--overwrite", action="store_true", help="replace an existing pbdata store at --out")
+    p.add_argument("--batch-units", type=_positive, default=None,
+                   help="work units per commit (default: the generator's); a kill loses at most one batch")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 def _summary(store) -> dict:
@@ -104,6 +113,8 @@ def _run(args: argparse.Namespace) -> int:
             from pbdata.generators.minislope.panels import plan
 
             p = plan(args.panel, scale=args.scale, seed=args.seed)
+        if args.batch_units:
+            p.batch_units = args.batch_units
         store = generate.run(p, args.out, mode=mode, progress=not args.no_progress)
         print(f"{args.out}: {store.n_records} records, {store.n_episodes} segments, hash {store.content_hash[:16]}")
         return 0

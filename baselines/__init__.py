@@ -1,0 +1,1 @@
+"""History baselines (ConvGRU, History Transformer) with PileBelief's interface."""
