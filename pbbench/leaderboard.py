@@ -1,0 +1,101 @@
+"""Leaderboard tables with provenance: ours beside the paper's, ratio, seeds, 95 % interval.
+
+Only paper-scale runs write to ``leaderboards/``; any other scale writes under ``runs/``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import platform
+import subprocess
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from pbbench.stats import bootstrap_ci
+
+REPO = Path(__file__).resolve().parents[1]
+LEADERBOARDS = REPO / "leaderboards"
+RUNS = REPO / "runs"
+
+
+@dataclasses.dataclass
+class Row:
+    """One reported quantity: per-seed values and the paper's reference value (None if absent)."""
+
+    group: str
+    """Row label, e.g. the model or evidence condition."""
+    metric: str
+    """Column label with unit, e.g. "J1" or "height_mm"."""
+    values: Sequence[float]
+    """Our value per seed (or per resampling unit)."""
+    paper: float | None = None
+    """The paper's value for this cell."""
+
+    def summary(self) -> dict:
+        mean, lo, hi = bootstrap_ci(self.values)
+        ratio = mean / self.paper if self.paper not in (None, 0) else float("nan")
+        return {"group": self.group, "metric": self.metric, "ours": mean, "ci95_low": lo, "ci95_high": hi,
+                "paper": float("nan") if self.paper is None else self.paper, "ratio": ratio,
+                "n": len(self.values), "values": " ".join(f"{v:.6g}" for v in self.values)}
+
+
+def git_commit() -> str:
+    """HEAD commit, with "+dirty" when tracked files differ from it."""
+    def git(*args):
+        return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.strip()
+
+    sha = git("rev-parse", "HEAD") or "unknown"
+    return sha + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
+
+
+def device_name(device: str) -> str:
+    if device.startswith("cuda"):
+        import torch
+
+        return torch.cuda.get_device_name(torch.device(device))
+    return f"cpu ({platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores)"
+
+
+def output_dir(scale: str) -> Path:
+    """leaderboards/ for paper-scale results, runs/<scale>/ otherwise."""
+    return LEADERBOARDS if scale == "paper" else RUNS / scale
+
+
+def write(name: str, rows: Sequence[Row], provenance: dict, scale: str, out_dir: Path | None = None) -> Path:
+    """Write ``<name>.md`` and ``<name>.csv``; return the markdown path."""
+    out = Path(out_dir) if out_dir is not None else output_dir(scale)
+    if scale != "paper" and out.resolve() == LEADERBOARDS.resolve():
+        raise ValueError(f"{name}: a {scale}-scale run may not write to leaderboards/; it writes under runs/")
+    out.mkdir(parents=True, exist_ok=True)
+    table = [r.summary() for r in rows]
+    with open(out / f"{name}.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(table[0]))
+        w.writeheader()
+        w.writerows(table)
+    lines = [f"# {name}", "", provenance.get("title", ""), "",
+             "| row | metric | ours | 95% CI | paper | ours/paper | n |", "|---|---|---|---|---|---|---|"]
+    for t in table:
+        ci = "-" if np.isnan(t["ci95_low"]) else f"[{t['ci95_low']:.4g}, {t['ci95_high']:.4g}]"
+        paper = "-" if np.isnan(t["paper"]) else f"{t['paper']:.4g}"
+        ratio = "-" if np.isnan(t["ratio"]) else f"{t['ratio']:.3f}"
+        lines.append(f"| {t['group']} | {t['metric']} | {t['ours']:.4g} | {ci} | {paper} | {ratio} | {t['n']} |")
+    lines += ["", "## Provenance", "", "```json", json.dumps(provenance, indent=2, sort_keys=True, default=str), "```", ""]
+    path = out / f"{name}.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
+PROVENANCE_KEYS = ("command", "commit", "datasets", "config", "seeds", "device", "wall_time_s", "scale")
+
+
+def provenance(command: str, datasets: dict[str, str], config: dict, seeds: Sequence[int], device: str,
+               wall_time_s: float, scale: str, title: str = "") -> dict:
+    """Everything needed to rebuild a result: exact command, commit, dataset content hashes,
+    config, seeds, device and wall time."""
+    return {"title": title, "command": command, "commit": git_commit(), "datasets": dict(datasets),
+            "config": config, "seeds": list(seeds), "device": device_name(device),
+            "wall_time_s": round(float(wall_time_s), 2), "scale": scale}
