@@ -1,4 +1,4 @@
-"""`pbdata` command line: generate, info, validate (view and import-scans join later).
+"""`pbdata` command line: generate, info, validate, view (import-scans joins later).
 
 Entry points only wire parts together; the work lives in pbdata's modules.
 """
@@ -24,6 +24,13 @@ def _parser() -> argparse.ArgumentParser:
 
     val = sub.add_parser("validate", help="check a store fully; exit 0, or print one line per problem and exit 1")
     val.add_argument("store", help="path of a pbdata zarr store")
+
+    view = sub.add_parser("view", help="write an episode as a rerun recording (.rrd) or open the viewer (viz extra)")
+    view.add_argument("store", help="path of a pbdata zarr store")
+    view.add_argument("--episode", type=int, required=True, help="episode_id to view (`pbdata info STORE` lists them)")
+    view.add_argument("--out", help="path of the .rrd recording to write")
+    view.add_argument("--spawn", action="store_true",
+                      help="open the rerun viewer (needs a display); with --out also writes the file")
 
     gen = sub.add_parser("generate", help="generate transition data into a new store")
     gsub = gen.add_subparsers(dest="generator", required=True, metavar="GENERATOR")
@@ -105,6 +112,12 @@ def _run(args: argparse.Namespace) -> int:
         if not problems:
             print(f"{args.store}: ok")
         return 1 if problems else 0
+    if args.command == "view":
+        from pbdata.views import record_episode
+
+        out = record_episode(args.store, args.episode, args.out, spawn=args.spawn)
+        print(f"{out}: episode {args.episode}; open it with `rerun {out}`" if out else f"episode {args.episode}: sent to the viewer")
+        return 0
     if args.command == "generate":
         from pbdata import generate
 
