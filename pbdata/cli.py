@@ -51,6 +51,8 @@ def _common_generate_flags(p: argparse.ArgumentParser) -> None:
     mode.add_argument("--overwrite", action="store_true", help="replace an existing pbdata store at --out")
     p.add_argument("--batch-units", type=_positive, default=None,
                    help="work units per commit (default: the generator's); a kill loses at most one batch")
+    p.add_argument("--workers", type=_positive, default=None,
+                   help="processes building units in parallel (default: one per core); output does not depend on it")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
@@ -128,7 +130,7 @@ def _run(args: argparse.Namespace) -> int:
             p = plan(args.panel, scale=args.scale, seed=args.seed)
         if args.batch_units:
             p.batch_units = args.batch_units
-        store = generate.run(p, args.out, mode=mode, progress=not args.no_progress)
+        store = generate.run(p, args.out, mode=mode, progress=not args.no_progress, workers=args.workers)
         print(f"{args.out}: {store.n_records} records, {store.n_episodes} segments, hash {store.content_hash[:16]}")
         return 0
     raise AssertionError(args.command)  # argparse rejects unknown commands

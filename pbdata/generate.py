@@ -10,6 +10,8 @@ resumed store equals that of a store written in one go.
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
+import os
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -36,29 +38,52 @@ class Plan:
     """Units per commit; a kill loses at most this many units of work."""
 
 
-def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True) -> Store:
-    """Write ``plan`` to ``out`` (mode: create | resume | overwrite); return the open store."""
-    store = Store.create(
-        out,
-        generator=plan.generator,
-        config=plan.config,
-        optional_fields=plan.optional_fields,
-        hidden_fields=plan.hidden_fields,
-        mode=mode,
-    )
+def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True, workers: int | None = None) -> Store:
+    """Write ``plan`` to ``out`` (mode: create | resume | overwrite); return the open store.
+
+    ``workers`` processes (default: one per core, at most 8) build units in parallel while
+    this process writes; units are committed in order, so the bytes written do not depend on
+    the worker count.
+    """
+    workers = max(1, min(os.cpu_count() or 1, 8) if workers is None else workers)
+    # The pool is forked before the store's lock is taken, so no worker inherits the lock.
+    pool = _pool(plan, workers) if workers > 1 and plan.unit_count > 1 else None
+    try:
+        store = Store.create(out, generator=plan.generator, config=plan.config, optional_fields=plan.optional_fields,
+                             hidden_fields=plan.hidden_fields, mode=mode)
+    except BaseException:
+        if pool is not None:
+            pool.terminate()
+        raise
     done = store.units_done
     bar = _bar(plan.unit_count, done, plan.generator, progress)
+    units = pool.imap(_make_unit, range(done, plan.unit_count)) if pool else map(plan.make_unit, range(done, plan.unit_count))
     try:
         while done < plan.unit_count:
             stop = min(done + plan.batch_units, plan.unit_count)
-            episodes = [ep for u in range(done, stop) for ep in plan.make_unit(u)]
+            episodes = [ep for _ in range(done, stop) for ep in next(units)]
             store.append(episodes, units_done=stop)
             bar.update(stop - done)
             done = stop
     finally:
         bar.close()
         store.close()
+        if pool is not None:
+            pool.terminate()
     return Store.open(out)
+
+
+_PLAN: Plan | None = None  # the plan a forked worker builds units of
+
+
+def _make_unit(u: int) -> list[Episode]:
+    return _PLAN.make_unit(u)
+
+
+def _pool(plan: Plan, workers: int):
+    global _PLAN
+    _PLAN = plan
+    return multiprocessing.get_context("fork").Pool(workers)
 
 
 def _bar(total: int, initial: int, desc: str, enabled: bool):

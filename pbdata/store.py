@@ -167,7 +167,9 @@ class Store:
     def _array(self, key: str) -> zarr.Array:
         if key not in self._arrays:
             try:
-                self._arrays[key] = self._group[key]
+                a = self._group[key]
+                # A writer stores every shard, even all-fill ones, so that a missing file means damage.
+                self._arrays[key] = a.with_config({"write_empty_chunks": True}) if self.writable else a
             except KeyError as e:
                 raise StoreError(f"{self.path}: array '{key}' is missing; regenerate the store") from e
             except Exception as e:
@@ -382,12 +384,10 @@ class Store:
         starts = n0 + np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
         writes = {f"records/{n}": np.concatenate(v) for n, v in data_cols.items()}
         writes |= {f"hidden/{n}": np.concatenate(v) for n, v in hidden_cols.items()}
-        # Every shard must exist on disk, even all-fill ones, so a missing file means damage.
-        with zarr.config.set({"array.write_empty_chunks": True}):
-            for key, a in writes.items():
-                self._write(key, n0, a)
-            self._write("episodes/start", e0, starts)
-            self._write("episodes/digest", e0, np.stack(digests))
+        for key, a in writes.items():
+            self._write(key, n0, a)
+        self._write("episodes/start", e0, starts)
+        self._write("episodes/digest", e0, np.stack(digests))
         all_digests = np.concatenate([self.read_digests(), np.stack(digests)])
         meta = dict(self.meta)
         meta["committed"] = {

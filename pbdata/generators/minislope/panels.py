@@ -1,1 +1,448 @@
+"""MiniSlope panels (paper Sec. 5.1, App. B-E) as resumable generation plans.
+
+Every panel is a list of work units; unit ``u`` draws only from
+``np.random.default_rng([seed, PANEL_CODE, u])``, so ``--resume`` and a fresh run write the
+same bytes. Episodes are continuous segments; the record a protocol scores is a *target*.
+
+Panels (target counts at ``--scale paper``; smoke is tiny, large is 10x paper):
+
+- ``sequential``: 256 training episodes of 10 scoops near one another on a fresh world.
+- ``ablation``: 1280 train / 320 val targets in matched groups of 4 (App. C.3).
+- ``tiles``: 640 train / 320 val targets; the validation units come from 8 geometry-position
+  clusters (pile kind x approach quadrant) that no training unit uses.
+- ``rollout``: 64 fresh 5-scoop episodes of successive nearby scoops (no earlier history).
+- ``decision``: 240 train / 80 calibration / 80 val states in matched groups of 4, each with
+  7 feasible candidates from a fixed generator with fixed offsets, every candidate simulated
+  from the same pre-action world (``candidate_action``, ``candidate_outcome``; App. E). The
+  executed action is candidate 0 and its outcome is the record's outcome.
+- ``revisit``: a region disturbed by a first scoop and revisited with the same action after
+  ``gap`` scoops elsewhere (>= 8 m away). Training gaps are drawn from 1..20; validation units
+  are pairs sharing the world, the disturbance and the target action at gaps 1 and 20.
+- ``ambiguity``: the paper's Fig. 1: two worlds with identical current crop and action whose
+  bucket volumes differ by >= 0.3 m3, whose deformations differ and whose best candidates differ.
+
+Matched groups (SPEC §5): variants of one base geometry that differ in their hidden material,
+support and loosened fields and in their own three earlier scoops near the target; then every
+world cell under the target crop takes variant 0's heights, so the current crop (and its
+validity, sensed once) is identical to the bit across the group while outcomes differ. Only the
+target record carries the group id (``matched_group``); history records carry -1. The named
+split of each record is in the ``split`` field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from pbdata.utility import utility
+
 PANELS = ("sequential", "ablation", "tiles", "rollout", "decision", "revisit", "ambiguity")
+SCALES = ("smoke", "paper", "large")
+REFERENCE_DENSITIES_KG_M3 = (1400, 1475, 1550, 1625, 1700, 1775, 1850)
+GROUP_SIZE = 4
+HISTORY_SCOOPS = 3
+SEQUENTIAL_SCOOPS = 10
+ROLLOUT_SCOOPS = 5
+REVISIT_GAPS = (1, 20)
+AMBIGUITY_MIN_DV_M3 = 0.3
+
+# targets per split at --scale paper (the paper's App. B counts); sequential counts episodes
+PAPER_SIZES: dict[str, dict[str, int]] = {
+    "sequential": {"train": 256},
+    "ablation": {"train": 1280, "val": 320},
+    "tiles": {"train": 640, "val": 320},
+    "rollout": {"val": 64},
+    "decision": {"train": 240, "calibration": 80, "val": 80},
+    "revisit": {"train": 256, "val": 32},  # val counts gap pairs
+    "ambiguity": {"val": 1},  # one pair
+}
+SMOKE_SIZES: dict[str, dict[str, int]] = {
+    "sequential": {"train": 4},
+    "ablation": {"train": 16, "val": 8},
+    "tiles": {"train": 32, "val": 32},
+    "rollout": {"val": 4},
+    "decision": {"train": 8, "calibration": 4, "val": 4},
+    "revisit": {"train": 6, "val": 2},
+    "ambiguity": {"val": 1},
+}
+PANEL_CODE = {name: i + 1 for i, name in enumerate(PANELS)}
+
+# decision candidates: fixed offsets (travel_m, depth_m, speed_mps, curl_deg) from the nominal action
+CANDIDATE_OFFSETS = (
+    (0.0, 0.0, 0.0, 0.0),
+    (0.0, 0.2, 0.0, 0.0),
+    (0.0, -0.15, 0.0, 0.0),
+    (0.8, 0.0, 0.0, 0.0),
+    (-0.6, 0.0, 0.0, 0.0),
+    (0.0, 0.0, -0.5, 20.0),
+    (0.0, 0.0, 0.8, -15.0),
+)
+TILE_KINDS = ("heap", "ramp", "ridge", "face")
+TILE_CLUSTERS = tuple((k, q) for k in TILE_KINDS for q in range(4))  # (pile kind, approach quadrant)
+VAL_CLUSTERS = tuple((k, q) for k, q in TILE_CLUSTERS if (TILE_KINDS.index(k) + q) % 2 == 1)  # 8, checkerboard
+TRAIN_CLUSTERS = tuple(c for c in TILE_CLUSTERS if c not in VAL_CLUSTERS)
+
+HIDDEN_SCALARS = ("repose_deg", "cohesion_kpa", "cutting_kpa", "density_kg_m3", "failure_height_m",
+                  "bucket_volume_true_m3", "peak_force_true_kn")
+HIDDEN_CROPS = ("support_depth_m", "loosened")
+
+
+def sizes(panel: str, scale: str) -> dict[str, int]:
+    """Targets per split for ``panel`` at ``scale``."""
+    if panel not in PANELS:
+        raise ValueError(f"panel must be one of {PANELS}, got {panel!r}")
+    if scale not in SCALES:
+        raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
+    if scale == "smoke":
+        return dict(SMOKE_SIZES[panel])
+    factor = 10 if scale == "large" and panel != "ambiguity" else 1
+    return {k: v * factor for k, v in PAPER_SIZES[panel].items()}
+
+
+def hidden_fields(candidates: bool) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """Hidden-group declaration for a store of these panels."""
+    from pbdata.schema import CANDIDATE_COUNT, CROP_SHAPE
+
+    out = {n: ("float64", ()) for n in HIDDEN_SCALARS}
+    out |= {n: ("float32", CROP_SHAPE) for n in HIDDEN_CROPS}
+    if candidates:
+        out["candidate_outcome_true"] = ("float64", (CANDIDATE_COUNT, 4))
+    return out
+
+
+def material_group(density_kg_m3: float) -> int:
+    """Label of the nearest reference density (the MPM groups of App. C.1)."""
+    return int(min(REFERENCE_DENSITIES_KG_M3, key=lambda d: abs(d - density_kg_m3)))
+
+
+def plan(panel: str, scale: str = "smoke", seed: int = 0, cfg=None):
+    """The generation plan of one panel: see the module docstring."""
+    from pbdata.generate import Plan
+    from pbdata.generators.minislope.config import MiniSlopeConfig
+
+    cfg = cfg or MiniSlopeConfig()
+    split_sizes = sizes(panel, scale)
+    units, per_unit = _units(panel, split_sizes)
+    builder = _Builder(cfg, panel, seed)
+    make = getattr(builder, f"_unit_{panel}")
+
+    def make_unit(u: int):
+        split, k = units[u]
+        return make(u, split, k, per_unit)
+
+    return Plan(
+        generator=f"minislope/{panel}",
+        config={"panel": panel, "scale": scale, "seed": seed, "sizes": split_sizes, "minislope": cfg.to_dict()},
+        unit_count=len(units),
+        make_unit=make_unit,
+        hidden_fields=hidden_fields(panel in ("decision", "ambiguity")),
+        optional_fields=("split",) + (("candidate_action", "candidate_outcome") if panel in ("decision", "ambiguity") else ()),
+        batch_units=8 if panel in ("ablation", "tiles", "decision") else 16,
+    )
+
+
+def _units(panel: str, split_sizes: dict[str, int]) -> tuple[list[tuple[str, int]], int]:
+    """[(split, index within split)] per unit, and the episode-id stride per unit."""
+    grouped = panel in ("ablation", "tiles", "decision")
+    units = []
+    for split, n in split_sizes.items():
+        count = -(-n // GROUP_SIZE) if grouped else n
+        units += [(split, k) for k in range(count)]
+    per_unit = GROUP_SIZE if grouped else 2 if panel in ("revisit", "ambiguity") else 1
+    return units, per_unit
+
+
+@dataclasses.dataclass
+class _Scoop:
+    """One simulated scoop, ready to become a record."""
+
+    action: object
+    result: object
+    pre_h: np.ndarray
+    pre_v: np.ndarray
+    post_h: np.ndarray
+    post_v: np.ndarray
+    hidden: dict
+
+
+class _Builder:
+    """Turns unit numbers into episodes; all randomness from the unit's own generator."""
+
+    def __init__(self, cfg, panel: str, seed: int):
+        from pbdata.generators.minislope import physics, sensing, world
+
+        self.cfg, self.panel, self.seed = cfg, panel, seed
+        self.physics, self.sensing, self.world = physics, sensing, world
+
+    # ----------------------------------------------------------------- pieces
+    def _rng(self, u: int, *extra: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, PANEL_CODE[self.panel], u, *extra])
+
+    def _scene_seed(self, u: int) -> int:
+        return int(self.seed) * 10_000_000 + PANEL_CODE[self.panel] * 1_000_000 + u
+
+    def _window(self, action, rng: np.random.Generator):
+        """Square scan window ahead of the entry, jittered by 1 m so sensing moves across the pile."""
+        ahead = self.sensing.scan_window_ahead(action.entry_x_m, action.entry_y_m, action.heading_rad, self.cfg.sensing)
+        return ahead.shifted(rng.normal(0.0, 1.0), rng.normal(0.0, 1.0))
+
+    def _observe(self, w, action, window) -> tuple[np.ndarray, np.ndarray]:
+        """(height (A, L) float32, NaN where invalid; valid (A, L) bool)."""
+        return self.sensing.crop_observation(w.height_m, window, action.entry_x_m, action.entry_y_m,
+                                             action.heading_rad, self.cfg.sensing, self.cfg.world.cell_size_m)
+
+    def _hidden(self, w, action) -> dict:
+        """Pre-action hidden state under the crop (nearest world cell of each sample)."""
+        rows, cols, _ = self.sensing.crop_to_world_cells(action.entry_x_m, action.entry_y_m, action.heading_rad,
+                                                         self.cfg.sensing, w.cell_size_m, w.cell_count)
+        m = w.material
+        return {
+            "repose_deg": m.repose_deg,
+            "cohesion_kpa": m.cohesion_kpa,
+            "cutting_kpa": m.cutting_kpa,
+            "density_kg_m3": m.density_kg_m3,
+            "failure_height_m": m.failure_height_m,
+            "support_depth_m": w.support_depth_m[rows, cols].astype(np.float32),
+            "loosened": w.loosened[rows, cols].astype(np.float32),
+        }
+
+    def _scoop(self, w, action, rng, window=None, pre=None) -> _Scoop:
+        """Sense, scoop ``w`` in place, sense again. ``pre`` overrides the pre-action view."""
+        window = window or self._window(action, rng)
+        pre_h, pre_v = pre if pre is not None else self._observe(w, action, window)
+        hidden = self._hidden(w, action)
+        result = self.physics.scoop(w, action, self.cfg, rng)
+        post_h, post_v = self._observe(w, action, window)
+        hidden["bucket_volume_true_m3"] = result.bucket_volume_true_m3
+        hidden["peak_force_true_kn"] = result.peak_force_true_kn
+        return _Scoop(action, result, pre_h, pre_v, post_h, post_v, hidden)
+
+    def _episode(self, episode_id: int, scene_seed: int, scenario: str, split: str, scoops: list[_Scoop],
+                 density_kg_m3: float, target_group: int = -1, candidates: list | None = None):
+        from pbdata.schema import Episode, Record
+
+        records = []
+        for t, s in enumerate(scoops, start=1):
+            a = s.action
+            values = {
+                "episode_id": episode_id,
+                "scoop_index": t,
+                "source": "minislope",
+                "scenario": scenario,
+                "scene_seed": scene_seed,
+                "material_group": material_group(density_kg_m3),
+                "collection": "minislope-v1",
+                "matched_group": target_group if t == len(scoops) else -1,
+                "pre_height_m": np.where(s.pre_v, s.pre_h, np.nan).astype(np.float32),
+                "post_height_m": np.where(s.post_v, s.post_h, np.nan).astype(np.float32),
+                "pre_valid": s.pre_v,
+                "post_valid": s.post_v,
+                "action_to_world": np.array([a.entry_x_m, a.entry_y_m, a.heading_rad]),
+                "action": a.to_vector().astype(np.float32),
+                "outcome": s.result.outcome.astype(np.float32),
+                "outcome_measured": np.ones(4, bool),
+                "valid": True,
+                "failure_reason": "",
+                "split": split,
+            }
+            hidden = dict(s.hidden)
+            if candidates is not None:
+                # only the decision state carries real candidates; history scoops repeat their own action
+                acts, outs, outs_true = candidates if t == len(scoops) else _self_candidates(s)
+                values["candidate_action"] = acts
+                values["candidate_outcome"] = outs
+                hidden["candidate_outcome_true"] = outs_true
+            records.append(Record(values, hidden))
+        return Episode(records)
+
+    def _near_scoops(self, w, rng, count: int, near_xy=None, radius_m: float = 2.5) -> list[_Scoop]:
+        """``count`` scoops, each entry within ``radius_m`` of ``near_xy`` (or of the previous entry)."""
+        out = []
+        for _ in range(count):
+            action = self.physics.sample_action(w, self.cfg, rng, near_xy_m=near_xy, near_radius_m=radius_m)
+            out.append(self._scoop(w, action, rng))
+            near_xy = near_xy or (action.entry_x_m, action.entry_y_m)
+        return out
+
+    def _footprint_mask(self, w, action) -> np.ndarray:
+        """(N, N) bool: every world cell of ``w`` that the crop at ``action`` reads (heights and sight lines)."""
+        return self.sensing.crop_support_mask(w.height_m, action.entry_x_m, action.entry_y_m, action.heading_rad,
+                                              self.cfg.sensing, w.cell_size_m)
+
+    def _candidates(self, w, action, rng_seed: list[int]):
+        """Simulate the 7 fixed-offset candidates from copies of the same pre-action world."""
+        acts, outs, outs_true = [], [], []
+        for j, cand in enumerate(candidate_actions(action, self.physics.Action)):
+            res = self.physics.scoop(w.copy(), cand, self.cfg, np.random.default_rng(rng_seed + [j]))
+            acts.append(cand.to_vector())
+            outs.append(res.outcome)
+            outs_true.append(res.outcome_true)
+        return np.array(acts, np.float32), np.array(outs, np.float32), np.array(outs_true)
+
+    def _matched_group(self, u: int, split: str, per_unit: int, geometry=None, near_xy=None,
+                       variants: int = GROUP_SIZE, candidates: bool = False, scenario: str | None = None,
+                       overrides: list[dict] | None = None):
+        """Episodes of one matched group (module docstring)."""
+        rng = self._rng(u)
+        base = self.world.make_world(self.cfg, rng, geometry=geometry)
+        target = self.physics.sample_action(base, self.cfg, rng, near_xy_m=near_xy, near_radius_m=3.0)
+        target_xy = (target.entry_x_m, target.entry_y_m)
+        worlds, histories = [], []
+        for j in range(variants):
+            rj = self._rng(u, j + 1)
+            kw = (overrides or [{}] * variants)[j]
+            wj = self.world.make_world(self.cfg, rj, geometry=base.geometry, **kw)
+            histories.append(self._near_scoops(wj, rj, HISTORY_SCOOPS, near_xy=target_xy, radius_m=2.5))
+            worlds.append(wj)
+        mask = self._footprint_mask(worlds[0], target)
+        for wj in worlds[1:]:
+            wj.overwrite_heights(mask, worlds[0].height_m)
+        window = self._window(target, rng)
+        view = self._observe(worlds[0], target, window)
+        episodes = []
+        group_id = self._scene_seed(u)
+        for j, wj in enumerate(worlds):
+            rj = self._rng(u, j + 1, 99)
+            cands = self._candidates(wj, target, [self.seed, PANEL_CODE[self.panel], u, j + 1, 77]) if candidates else None
+            if candidates:
+                # the executed candidate 0 shares the candidate's generator, so its outcome is the label's
+                rj = np.random.default_rng([self.seed, PANEL_CODE[self.panel], u, j + 1, 77, 0])
+            last = self._scoop(wj, target, rj, window=window, pre=view)
+            episodes.append(self._episode(u * per_unit + j, self._scene_seed(u), scenario or self.panel, split,
+                                          histories[j] + [last], wj.material.density_kg_m3, group_id, cands))
+        return episodes
+
+    # ------------------------------------------------------------------ units
+    def _unit_sequential(self, u, split, k, per_unit):
+        rng = self._rng(u)
+        w = self.world.make_world(self.cfg, rng)
+        scoops, near = [], None
+        for _ in range(SEQUENTIAL_SCOOPS):
+            action = self.physics.sample_action(w, self.cfg, rng, near_xy_m=near, near_radius_m=2.5)
+            scoops.append(self._scoop(w, action, rng))
+            # mostly stay in the neighbourhood; sometimes move on across the pile
+            near = (action.entry_x_m, action.entry_y_m) if rng.random() < 0.8 else None
+        return [self._episode(u, self._scene_seed(u), "sequential", split, scoops, w.material.density_kg_m3)]
+
+    def _unit_ablation(self, u, split, k, per_unit):
+        return self._matched_group(u, split, per_unit)
+
+    def _unit_tiles(self, u, split, k, per_unit):
+        clusters = VAL_CLUSTERS if split == "val" else TRAIN_CLUSTERS
+        kind, quadrant = clusters[k % len(clusters)]
+        rng = self._rng(u, 555)
+        geometry = self.world.sample_geometry(self.cfg, rng, kind)
+        angle = math.pi / 4 + quadrant * math.pi / 2
+        near = (geometry.center_x_m + 3.0 * math.cos(angle), geometry.center_y_m + 3.0 * math.sin(angle))
+        return self._matched_group(u, split, per_unit, geometry=geometry, near_xy=near,
+                                   scenario=f"tiles:{kind}:q{quadrant}")
+
+    def _unit_decision(self, u, split, k, per_unit):
+        return self._matched_group(u, split, per_unit, candidates=True)
+
+    def _unit_rollout(self, u, split, k, per_unit):
+        rng = self._rng(u)
+        w = self.world.make_world(self.cfg, rng)
+        scoops, near = [], None
+        for _ in range(ROLLOUT_SCOOPS):
+            action = self.physics.sample_action(w, self.cfg, rng, near_xy_m=near, near_radius_m=1.5)
+            scoops.append(self._scoop(w, action, rng))
+            near = (action.entry_x_m, action.entry_y_m)
+        return [self._episode(u, self._scene_seed(u), "rollout", split, scoops, w.material.density_kg_m3)]
+
+    def _unit_revisit(self, u, split, k, per_unit):
+        rng = self._rng(u)
+        w = self.world.make_world(self.cfg, rng)
+        first = self._scoop(w, self.physics.sample_action(w, self.cfg, rng), rng)
+        a1 = first.action
+        gaps = REVISIT_GAPS if split == "val" else (int(rng.integers(1, 21)),)
+        # intervening scoops far from the disturbed region (opposite side of the pile)
+        g = w.geometry
+        far = (2 * g.center_x_m - a1.entry_x_m, 2 * g.center_y_m - a1.entry_y_m)
+        after_first = w.copy()
+        elsewhere_rng = self._rng(u, 1)
+        elsewhere = []
+        for _ in range(max(gaps)):
+            action = self._far_action(w, elsewhere_rng, far, (a1.entry_x_m, a1.entry_y_m))
+            elsewhere.append(action)
+        target = self.physics.Action(a1.entry_x_m, a1.entry_y_m, a1.heading_rad, a1.travel_m,
+                                     min(a1.depth_m + 0.1, 1.2), a1.speed_mps, a1.curl_deg)
+        episodes = []
+        for j, gap in enumerate(gaps):
+            wj = after_first.copy()
+            rj = self._rng(u, 2 + j)
+            scoops = [first] + [self._scoop(wj, a, rj) for a in elsewhere[:gap]]
+            scoops.append(self._scoop(wj, target, self._rng(u, 50)))
+            episodes.append(self._episode(u * per_unit + j, self._scene_seed(u), f"revisit:gap{gap}", split,
+                                          scoops, w.material.density_kg_m3, self._scene_seed(u)))
+        return episodes
+
+    def _far_action(self, w, rng, near_xy, avoid_xy, min_distance_m: float = 8.0, floor_m: float = 5.0):
+        """A feasible action away from ``avoid_xy``: the first of up to 40 draws (near ``near_xy``, then
+        anywhere) at least ``min_distance_m`` away, else the farthest draw if it is ``floor_m`` away."""
+        best, best_d = None, -1.0
+        for k in range(40):
+            a = self.physics.sample_action(w, self.cfg, rng, near_xy_m=near_xy if k < 20 else None,
+                                           near_radius_m=5.0)
+            d = math.hypot(a.entry_x_m - avoid_xy[0], a.entry_y_m - avoid_xy[1])
+            if d >= min_distance_m:
+                return a
+            if d > best_d:
+                best, best_d = a, d
+        if best_d >= floor_m:
+            return best
+        raise RuntimeError(f"revisit: no feasible action {floor_m} m away from the disturbed region")
+
+    def _unit_ambiguity(self, u, split, k, per_unit):
+        """Search seeds in order for a pair meeting the Fig. 1 conditions (deterministic)."""
+        overrides = [{"support_depth_mean_m": 0.62}, {"support_depth_mean_m": 0.38}]
+        for attempt in range(400):
+            eps = self._matched_group(u + 1000 * attempt, split, per_unit, variants=2, candidates=True,
+                                      scenario="ambiguity", overrides=overrides)
+            if ambiguity_holds(eps):
+                # renumber to this unit so ids stay increasing whatever attempt succeeded
+                return [_renumber(ep, u * per_unit + j) for j, ep in enumerate(eps)]
+        raise RuntimeError("ambiguity: no pair found in 400 attempts; check the MiniSlope config")
+
+
+def candidate_actions(action, action_cls) -> list:
+    """The 7 candidates: nominal plus fixed (travel, depth, speed, curl) offsets, clipped feasible."""
+    out = []
+    for dt, dd, ds, dc in CANDIDATE_OFFSETS:
+        out.append(action_cls(
+            action.entry_x_m, action.entry_y_m, action.heading_rad,
+            float(np.clip(action.travel_m + dt, 0.8, 5.0)), float(np.clip(action.depth_m + dd, 0.1, 1.2)),
+            float(np.clip(action.speed_mps + ds, 0.3, 2.5)), float(np.clip(action.curl_deg + dc, 0.0, 60.0)),
+        ))  # fmt: skip
+    return out
+
+
+def ambiguity_holds(episodes) -> bool:
+    """Fig. 1 conditions on the two target records: same crop and action, dV >= 0.3 m3,
+    different deformation, different best candidate."""
+    a, b = (ep.records[-1] for ep in episodes)
+    same_input = all(np.array_equal(a[n], b[n], equal_nan=True) for n in ("pre_height_m", "pre_valid", "action"))
+    dv = abs(float(a["outcome"][0]) - float(b["outcome"][0]))
+    da = np.nan_to_num(a["post_height_m"] - a["pre_height_m"])
+    db = np.nan_to_num(b["post_height_m"] - b["pre_height_m"])
+    best_a = int(np.argmax(utility(a["candidate_outcome"], a["candidate_action"])))
+    best_b = int(np.argmax(utility(b["candidate_outcome"], b["candidate_action"])))
+    return same_input and dv >= AMBIGUITY_MIN_DV_M3 and float(np.abs(da - db).max()) > 0.02 and best_a != best_b
+
+
+def _self_candidates(s: _Scoop):
+    """History scoops are not decision states: all 7 slots repeat the executed action and outcome."""
+    from pbdata.schema import CANDIDATE_COUNT
+
+    act = np.repeat(s.action.to_vector()[None].astype(np.float32), CANDIDATE_COUNT, 0)
+    out = np.repeat(s.result.outcome[None].astype(np.float32), CANDIDATE_COUNT, 0)
+    return act, out, np.repeat(s.result.outcome_true[None], CANDIDATE_COUNT, 0)
+
+
+def _renumber(episode, episode_id: int):
+    from pbdata.schema import Episode, Record
+
+    return Episode([Record(r.values | {"episode_id": episode_id}, r.hidden) for r in episode.records])
+

@@ -1,0 +1,322 @@
+"""MiniSlope world state and the seeded pile-geometry family (SPEC §5, paper Sec. 5.1).
+
+Conventions: world arrays are (N, N) = (120, 120) float64 indexed ``[row = y, col = x]``;
+cell (r, c) has its centre at x = (c + 0.5) * cell, y = (r + 0.5) * cell, cell = 0.25 m.
+
+State:
+- ``height_m``: surface elevation [m] (visible where scanned).
+- ``support_m``: elevation of the hidden hard support layer [m]; the bucket cannot cut below
+  it and it never moves; ``support_m <= height_m`` everywhere. Drawn as the initial surface
+  minus a smooth random depth field (mean ~0.5 m, metres of correlation length).
+- ``loosened``: hidden loosened fraction in [0, 1] (1 where earlier scoops cut, spilled,
+  failed or moved material); loosened ground cuts easier and stands less tall.
+- ``material``: hidden per-world scalars (repose angle, cohesion, cutting resistance,
+  density) held for the episode.
+
+``make_world`` draws geometry (heap, ramp, ridge or bench face, with earlier trenches and
+spoil deposits), then the hidden fields and material, in a fixed order from ``rng``, and
+settles the result (failure + relaxation) so every world starts in equilibrium.
+For matched groups: pass the base world's ``geometry`` (and, optionally, ``material``)
+to ``make_world`` with another ``rng`` to get variants that differ in hidden fields; run
+their own earlier scoops; then ``overwrite_heights`` with the base's visible cells.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from pbdata.generators.minislope.config import MiniSlopeConfig
+from pbdata.generators.minislope.physics import GRAVITY_MPS2, RelaxStats, relax, settle
+
+
+@dataclasses.dataclass(frozen=True)
+class Material:
+    """Hidden material response of one world (held for the episode)."""
+
+    repose_deg: float
+    """Angle of repose [deg]: the critical slope of relaxation."""
+    cohesion_kpa: float
+    """Cohesion [kPa]: sets the failure height."""
+    cutting_kpa: float
+    """Specific cutting resistance of undisturbed ground [kPa = kN per m2 of cut cross-section]."""
+    density_kg_m3: float
+    """Bulk density [kg/m3]: load weight."""
+
+    @property
+    def failure_angle_deg(self) -> float:
+        """Rankine active failure-plane angle 45 + phi / 2 [deg]."""
+        return 45.0 + 0.5 * self.repose_deg
+
+    @property
+    def failure_height_m(self) -> float:
+        """Critical unsupported face height 4 c / (rho g) tan(45 + phi / 2) (Terzaghi) [m]."""
+        gamma_kn_m3 = self.density_kg_m3 * GRAVITY_MPS2 / 1000.0
+        return 4.0 * self.cohesion_kpa / gamma_kn_m3 * math.tan(math.radians(self.failure_angle_deg))
+
+    def to_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class Geometry:
+    """Parameters of one visible pile geometry; ``render_geometry`` turns it into heights."""
+
+    kind: str
+    """One of heap, ramp, ridge, face."""
+    center_x_m: float
+    """Pile centre x [m]."""
+    center_y_m: float
+    """Pile centre y [m]."""
+    height_m: float
+    """Crest height above the floor [m]."""
+    slope_deg: float
+    """Flank slope [deg]."""
+    orientation_rad: float
+    """Long-axis direction, counter-clockwise from +x [rad]."""
+    half_length_m: float
+    """Half length of the crest (ridge), plateau (ramp) or elongation (heap) [m]."""
+    face_height_m: float
+    """Bench face height ('face' only) [m]."""
+    face_offset_m: float
+    """Signed offset of the bench face line from the centre along the long axis [m]."""
+    digs: tuple[tuple[float, ...], ...]
+    """Earlier trenches: (x_m, y_m, heading_rad, length_m, width_m, depth_m) each."""
+    deposits: tuple[tuple[float, ...], ...]
+    """Loose spoil deposits: (x_m, y_m, radius_m, height_m) each."""
+    roughness_seed: int
+    """Seed of the smooth roughness field."""
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["digs"] = [list(t) for t in self.digs]
+        d["deposits"] = [list(t) for t in self.deposits]
+        return d
+
+
+@dataclasses.dataclass
+class World:
+    """MiniSlope state. Arrays are (N, N) float64 [row = y, col = x]; see the module docstring."""
+
+    height_m: np.ndarray
+    """(N, N) surface elevation [m]."""
+    support_m: np.ndarray
+    """(N, N) hidden support-layer elevation [m] (never cut, never moves; <= height_m)."""
+    loosened: np.ndarray
+    """(N, N) hidden loosened fraction [-] in [0, 1]."""
+    material: Material
+    """Hidden material scalars."""
+    cell_size_m: float = 0.25
+    """Cell size [m]."""
+    floor_m: float = 0.0
+    """Elevation of the open boundary outside the world [m]."""
+    geometry: Geometry | None = None
+    """The visible geometry this world was made from (None if built by hand)."""
+
+    def __post_init__(self) -> None:
+        for name in ("height_m", "support_m", "loosened"):
+            a = getattr(self, name)
+            if not (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim == 2 and a.flags.c_contiguous):
+                raise ValueError(f"{name} must be a C-contiguous 2-D float64 array")
+            if a.shape != self.height_m.shape or a.shape[0] != a.shape[1]:
+                raise ValueError(f"{name} must have the square shape {self.height_m.shape}, got {a.shape}")
+
+    @property
+    def cell_count(self) -> int:
+        return self.height_m.shape[0]
+
+    @property
+    def support_depth_m(self) -> np.ndarray:
+        """(N, N) depth of the support below the surface [m]."""
+        return self.height_m - self.support_m
+
+    def copy(self) -> World:
+        """Independent copy (three array copies, ~0.35 MB; material and geometry are immutable)."""
+        return World(self.height_m.copy(), self.support_m.copy(), self.loosened.copy(), self.material,
+                     self.cell_size_m, self.floor_m, self.geometry)
+
+    def volume_m3(self) -> float:
+        """Sum of surface heights x cell area [m3] (relative to z = 0; conserved by relaxation)."""
+        return float(self.height_m.sum()) * self.cell_size_m**2
+
+    def overwrite_heights(self, mask: np.ndarray, height_m: np.ndarray) -> None:
+        """Set ``height_m`` where ``mask`` (N, N) bool is True to ``height_m[mask]`` (same shape as the world).
+
+        Keeps the invariant support <= height by lowering the support where a new height lies
+        below it (the hard layer is then exposed there). The seam with the cells not
+        overwritten may exceed the critical slope; a later scoop relaxes it where its
+        avalanche reaches, ``settle_region`` does so explicitly."""
+        if mask.shape != self.height_m.shape or height_m.shape != self.height_m.shape:
+            raise ValueError(f"mask and height_m must have shape {self.height_m.shape}")
+        self.height_m[mask] = height_m[mask]
+        np.minimum(self.support_m, self.height_m, out=self.support_m)
+
+    def settle_region(self, cfg: MiniSlopeConfig, box: tuple[int, int, int, int] | None = None) -> RelaxStats:
+        """Relax the surface starting from ``box`` (r0, r1, c0, c1) half-open (default: whole world)."""
+        rc = cfg.relax
+        return relax(self.height_m, self.support_m, self.material.repose_deg, self.cell_size_m, box, rc.flux_gain,
+                     rc.tol_m, rc.max_sweeps, self.floor_m)
+
+
+def hidden_params(world: World) -> dict[str, np.ndarray | float]:
+    """Everything a model must not receive: material scalars and the hidden (N, N) fields.
+
+    ``height_m`` is included because only the scanned crop of it is observed."""
+    m = world.material
+    return {
+        "repose_deg": float(m.repose_deg),
+        "cohesion_kpa": float(m.cohesion_kpa),
+        "cutting_kpa": float(m.cutting_kpa),
+        "density_kg_m3": float(m.density_kg_m3),
+        "failure_height_m": float(m.failure_height_m),
+        "failure_angle_deg": float(m.failure_angle_deg),
+        "support_m": world.support_m.copy(),
+        "support_depth_m": world.support_depth_m,
+        "loosened": world.loosened.copy(),
+        "height_m": world.height_m.copy(),
+    }
+
+
+# --------------------------------------------------------------------------------------
+# random fields and geometry
+# --------------------------------------------------------------------------------------
+
+
+def smooth_field(rng: np.random.Generator, n: int, cell_size_m: float, corr_m: float) -> np.ndarray:
+    """(n, n) zero-mean, unit-std Gaussian random field with Gaussian covariance of length ``corr_m`` [m].
+
+    White noise filtered in Fourier space on a grid padded by 2 correlation lengths (no wrap-around)."""
+    pad = int(math.ceil(2.0 * corr_m / cell_size_m))
+    m = n + 2 * pad
+    noise = rng.standard_normal((m, m))
+    k = 2.0 * math.pi * np.fft.fftfreq(m, d=cell_size_m)
+    k2 = k[:, None] ** 2 + k[None, :] ** 2
+    field = np.fft.ifft2(np.fft.fft2(noise) * np.exp(-0.25 * k2 * corr_m**2)).real[pad : pad + n, pad : pad + n]
+    std = field.std()
+    return (field - field.mean()) / (std if std > 0 else 1.0)
+
+
+def sample_geometry(cfg: MiniSlopeConfig, rng: np.random.Generator, kind: str | None = None) -> Geometry:
+    """Draw one geometry of the family (``kind`` None: uniform over ``cfg.world.geometry_kinds``)."""
+    w = cfg.world
+    if kind is None:
+        kind = w.geometry_kinds[int(rng.integers(len(w.geometry_kinds)))]
+    if kind not in ("heap", "ramp", "ridge", "face"):
+        raise ValueError(f"kind must be one of heap, ramp, ridge, face, got {kind!r}")
+    size = w.size_m
+    cx = 0.5 * size + rng.uniform(-w.pile_offset_m, w.pile_offset_m)
+    cy = 0.5 * size + rng.uniform(-w.pile_offset_m, w.pile_offset_m)
+    height = rng.uniform(*w.pile_height_m)
+    slope = rng.uniform(*w.pile_slope_deg)
+    orient = rng.uniform(-math.pi, math.pi)
+    half_len = {"heap": rng.uniform(0.0, 1.5), "ridge": rng.uniform(2.0, 4.0), "ramp": rng.uniform(1.5, 3.0),
+                "face": rng.uniform(0.0, 2.0)}[kind]
+    # keep the toe 2 m inside the world: shrink the height if the footprint would not fit
+    reach = 0.5 * size - w.pile_offset_m - 2.0 - half_len
+    height = min(height, reach * math.tan(math.radians(slope)))
+    face_h = rng.uniform(*w.face_height_m) if kind == "face" else 0.0
+    face_off = rng.uniform(-0.3, 0.6) * half_len if kind == "face" else 0.0
+    run = height / math.tan(math.radians(slope))
+    digs, deposits = [], []
+    for _ in range(int(rng.integers(w.dig_count[0], w.dig_count[1] + 1))):
+        ang = rng.uniform(-math.pi, math.pi)
+        rad = rng.uniform(0.3, 0.9) * (run + half_len)
+        x, y = cx + rad * math.cos(ang), cy + rad * math.sin(ang)
+        head = math.atan2(cy - y, cx - x) + rng.uniform(-0.6, 0.6)
+        length, width, depth = rng.uniform(1.5, 3.5), rng.uniform(1.2, 1.5), rng.uniform(*w.dig_depth_m)
+        digs.append((x, y, head, length, width, depth))
+        # spoil beside the trench, 0.8-2 m to one side of its start
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        off = rng.uniform(0.8, 2.0)
+        deposits.append((x - side * off * math.sin(head), y + side * off * math.cos(head), rng.uniform(0.6, 1.2),
+                         rng.uniform(*w.deposit_height_m)))
+    return Geometry(kind, cx, cy, height, slope, orient, half_len, face_h, face_off, tuple(digs), tuple(deposits),
+                    int(rng.integers(2**31)))
+
+
+def render_geometry(geom: Geometry, cfg: MiniSlopeConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(height_m, deposit_m, dug) (N, N): surface incl. deposits, the loose-deposit thickness, and a mask
+    of cells touched by earlier digging (trench floors and deposits). Deterministic in ``geom``."""
+    w = cfg.world
+    n, cell = w.cell_count, w.cell_size_m
+    yy, xx = (np.mgrid[0:n, 0:n] + 0.5) * cell  # (N, N) each
+    co, so = math.cos(geom.orientation_rad), math.sin(geom.orientation_rad)
+    p = (xx - geom.center_x_m) * co + (yy - geom.center_y_m) * so  # along the long axis
+    q = -(xx - geom.center_x_m) * so + (yy - geom.center_y_m) * co  # across it
+    t = math.tan(math.radians(geom.slope_deg))
+    r0 = 1.0  # crest rounding radius [m]
+    if geom.kind == "ramp":
+        # driveable ramp at half the flank slope up to a plateau; flanks on the other sides
+        along = np.minimum(0.5 * t * (p + geom.half_length_m + 2.0 * geom.height_m / t), geom.height_m)
+        along = np.minimum(along, geom.height_m - t * (p - geom.half_length_m))
+        z = np.minimum(along, geom.height_m - t * (np.abs(q) - 2.0))
+    else:
+        dp = np.maximum(np.abs(p) - geom.half_length_m, 0.0)
+        rr = np.sqrt(dp**2 + q**2)
+        z = geom.height_m - t * (np.sqrt(rr**2 + r0**2) - r0)
+    z = np.maximum(z, 0.0)
+    if geom.kind == "face":
+        # bench cut by earlier digging: the part beyond the face line is lowered by the face height
+        z = np.where(p > geom.face_offset_m, np.maximum(z - geom.face_height_m, 0.0), z)
+    rough_rng = np.random.default_rng(geom.roughness_seed)
+    z = z + w.roughness_m * smooth_field(rough_rng, n, cell, w.roughness_corr_m) * (z > 0.0)
+    dug = np.zeros((n, n), bool)
+    for x, y, head, length, width, depth in geom.digs:
+        ch, sh = math.cos(head), math.sin(head)
+        a = (xx - x) * ch + (yy - y) * sh
+        b = -(xx - x) * sh + (yy - y) * ch
+        inside = (a >= 0.0) & (a <= length) & (np.abs(b) <= 0.5 * width)
+        z = np.where(inside, z - depth, z)
+        dug |= inside
+    deposit = np.zeros((n, n))
+    for x, y, radius, hgt in geom.deposits:
+        d2 = (xx - x) ** 2 + (yy - y) ** 2
+        deposit += hgt * np.exp(-0.5 * d2 / radius**2) * (d2 < 9.0 * radius**2)
+    dug |= deposit > 0.01
+    return w.floor_m + z + deposit, deposit, dug
+
+
+def sample_material(cfg: MiniSlopeConfig, rng: np.random.Generator) -> Material:
+    """Draw the hidden material scalars uniformly from the config ranges (fixed draw order)."""
+    mc = cfg.material
+    return Material(
+        repose_deg=float(rng.uniform(*mc.repose_deg)),
+        cohesion_kpa=float(rng.uniform(*mc.cohesion_kpa)),
+        cutting_kpa=float(rng.uniform(*mc.cutting_kpa)),
+        density_kg_m3=float(rng.uniform(*mc.density_kg_m3)),
+    )
+
+
+def make_world(
+    cfg: MiniSlopeConfig,
+    rng: np.random.Generator,
+    geometry: Geometry | str | None = None,
+    material: Material | None = None,
+    support_depth_mean_m: float | None = None,
+) -> World:
+    """Make a settled world: geometry (given, of a given kind, or drawn), then material, support-depth
+    field and loosened field drawn from ``rng`` in that order (always drawn, so overriding
+    ``material`` or ``support_depth_mean_m`` leaves the other hidden fields unchanged)."""
+    mc, w = cfg.material, cfg.world
+    if not isinstance(geometry, Geometry):
+        geometry = sample_geometry(cfg, rng, geometry)
+    height, deposit, dug = render_geometry(geometry, cfg)
+    drawn = sample_material(cfg, rng)
+    material = drawn if material is None else material
+    depth_mean = rng.uniform(*mc.support_depth_m)
+    if support_depth_mean_m is not None:
+        depth_mean = support_depth_mean_m
+    corr = rng.uniform(*mc.support_corr_m)
+    n, cell = w.cell_count, w.cell_size_m
+    depth = depth_mean + mc.support_depth_std_m * smooth_field(rng, n, cell, corr)
+    depth = np.maximum(depth, mc.support_depth_min_m)
+    support = np.ascontiguousarray(height - deposit - depth)
+    loose_mean = rng.uniform(*mc.loosened_mean)
+    loosened = np.clip(loose_mean + 0.15 * smooth_field(rng, n, cell, mc.loosened_corr_m), 0.0, 1.0)
+    loosened[dug] = 1.0
+    world = World(np.ascontiguousarray(height), support, np.ascontiguousarray(loosened), material, cell,
+                  w.floor_m, geometry)
+    settle(world, cfg)
+    return world

@@ -1,0 +1,185 @@
+"""The MPM collection as a resumable ``pbdata.generate.Plan``: one unit = one segment.
+
+A segment settles a freshly built pile (scene seed from the run seed, source and scene
+index), then runs its consecutive scoops; between scoops the bucket is emptied out of the
+scene, parked, and the pile relaxes (App. C.2: unloading, cleaning and reset between
+scoops). Every scoop becomes one record, failed ones included (valid False, NaN outcomes).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import zlib
+from collections.abc import Callable
+
+import numpy as np
+
+from pbdata.generate import Plan
+from pbdata.generators.mpm.config import MpmConfig, SegmentSpec, config_for_scale
+from pbdata.generators.mpm.controller import CONTROLLER_VISIBLE, draw_scoop
+from pbdata.generators.mpm.materials import GROUPS
+from pbdata.generators.mpm.scene import REMOVED, draw_heaps, lattice
+from pbdata.schema import CROP_SHAPE, CropGrid, Episode, Record
+
+log = logging.getLogger("pbdata.mpm")
+
+HIDDEN_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
+    # material group (App. C.1): never model inputs
+    "density_kg_m3": ("float64", ()),
+    "friction_deg": ("float64", ()),
+    "friction_mu": ("float64", ()),
+    "young_modulus_pa": ("float64", ()),
+    "poisson_ratio": ("float64", ()),
+    "cohesion_pa": ("float64", ()),
+    # controller internals and raw measurements
+    "target_load_kn": ("float64", ()),
+    "peak_force_raw_kn": ("float64", ()),
+    "hold_load_kg": ("float64", ()),
+    "hold_force_z_kn": ("float64", ()),
+    "drag_travel_m": ("float64", ()),
+    "unloaded_m3": ("float64", ()),
+    "particle_volume_l": ("float64", ()),
+    "dynamic_count": ("int64", ()),
+    "boundary_motion_m": ("float64", ()),
+    "steps": ("int64", ()),
+    # scene
+    "settle_floor_force_ratio": ("float64", ()),
+    "settle_s": ("float64", ()),
+}
+"""hidden/ fields of every MPM record: name -> (dtype, per-record shape)."""
+
+
+def scene_seed(seed: int, spec: SegmentSpec) -> int:
+    """Pile seed of a segment: the same for segments sharing (source, scene_index)."""
+    ss = np.random.SeedSequence([seed, zlib.crc32(spec.source.encode()), spec.scene_index])
+    return int(ss.generate_state(1, dtype=np.uint32)[0])
+
+
+def plan(
+    scale: str = "paper",
+    seed: int = 0,
+    *,
+    config: MpmConfig | None = None,
+    on_scoop: Callable[[dict], None] | None = None,
+    progress: bool = True,
+) -> Plan:
+    """The ``pbdata generate mpm`` plan: one unit per segment of ``config.segments``.
+
+    scale: smoke | paper | large (``config_for_scale``); config overrides it when given.
+    on_scoop: called after every scoop with a dict of its ids and timings (also logged).
+    """
+    cfg = config or config_for_scale(scale, seed)
+    hidden = dict(HIDDEN_FIELDS)
+    if cfg.record_timing:
+        hidden["scoop_wall_s"] = ("float64", ())
+
+    def make_unit(u: int) -> list[Episode]:
+        return [run_segment(cfg, u, on_scoop=on_scoop, progress=progress)]
+
+    return Plan(
+        generator=f"mpm/{cfg.scale}",
+        config=cfg.to_dict(),
+        unit_count=len(cfg.segments),
+        make_unit=make_unit,
+        hidden_fields=hidden,
+        optional_fields=("controller", "controller_visible"),
+        batch_units=1,
+    )
+
+
+def build_scene(cfg: MpmConfig, spec: SegmentSpec, seed_value: int, cache_dir: str | None = None):
+    """Build (not settle) the Newton scene of a segment."""
+    from pbdata.generators.mpm.sim import MpmScene
+
+    mat = GROUPS[spec.material_group]
+    rng = np.random.default_rng(seed_value)
+    heaps = draw_heaps(rng, spec.task_side_m, cfg.scene, mat.friction_deg)
+    positions = lattice(heaps, spec.task_side_m, cfg.solver.spacing_m)
+    return MpmScene(cfg, mat, positions, spec.task_side_m, cache_dir=cache_dir)
+
+
+def run_segment(
+    cfg: MpmConfig,
+    u: int,
+    *,
+    on_scoop: Callable[[dict], None] | None = None,
+    progress: bool = False,
+    scene=None,
+) -> Episode:
+    """Simulate segment ``u`` of the collection and return its episode (deterministic in cfg.seed, u)."""
+    spec = cfg.segments[u]
+    mat = GROUPS[spec.material_group]
+    sseed = scene_seed(cfg.seed, spec)
+    rng = np.random.default_rng([cfg.seed, u])
+    grid = CropGrid()
+    scene = scene or build_scene(cfg, spec, sseed)
+    settled = scene.settle()
+    work_heading = float(rng.uniform(-math.pi, math.pi))
+    records: list[Record] = []
+    bar = _bar(spec.scoop_count, f"segment {u} ({spec.source}, {spec.material_group})", progress)
+    for i in range(1, spec.scoop_count + 1):
+        world_map = scene.world_map(grid)
+        terrain = scene.terrain()
+        centre = (float(terrain[:, 0].mean()), float(terrain[:, 1].mean()))
+        sp = draw_scoop(rng, world_map, grid.world_cell_m, work_heading, centre, spec.task_side_m,
+                        mat.density_kg_m3, cfg.controller)
+        pre_h, pre_v = scene.scan(sp.transform, grid)
+        res = scene.scoop(sp, world_map, grid)
+        if res.failure_reason == "solver_divergence":
+            post_h, post_v = np.full(CROP_SHAPE, np.nan, np.float32), np.zeros(CROP_SHAPE, bool)
+        else:
+            post_h, post_v = scene.scan(sp.transform, grid)
+        records.append(_record(cfg, u, i, spec, sseed, sp, res, pre_h, pre_v, post_h, post_v, settled))
+        info = {"episode_id": u, "scoop_index": i, "valid": res.valid, "failure_reason": res.failure_reason,
+                "steps": res.steps, "wall_s": res.wall_s, "solver_s": res.solver_s,
+                "dynamic_count": res.dynamic_count, "bucket_volume_m3": res.bucket_volume_m3,
+                "peak_force_kn": res.peak_force_kn}
+        log.info("mpm scoop %s", info)
+        if on_scoop:
+            on_scoop(info)
+        bar.set_postfix(s_per_scoop=f"{res.wall_s:.1f}", valid=res.valid)
+        bar.update(1)
+        if res.failure_reason == "solver_divergence":
+            break  # the scene is lost; the segment ends with this invalid record
+    bar.close()
+    return Episode(records)
+
+
+def _record(cfg, u, i, spec, sseed, sp, res, pre_h, pre_v, post_h, post_v, settled) -> Record:
+    mat = GROUPS[spec.material_group]
+    outcome = np.array([res.bucket_volume_m3, res.peak_force_kn, res.boundary_flow_m3, res.failure_volume_m3],
+                       dtype=np.float32)
+    values = dict(
+        episode_id=u, scoop_index=i, source=spec.source, scenario=spec.scenario, scene_seed=sseed,
+        material_group=spec.material_group, collection=spec.collection, matched_group=-1,
+        pre_height_m=pre_h, post_height_m=post_h, pre_valid=pre_v, post_valid=post_v,
+        action_to_world=sp.transform, action=sp.action(),
+        controller=sp.controller(cfg.controller, cfg.bucket), controller_visible=CONTROLLER_VISIBLE.copy(),
+        outcome=outcome, outcome_measured=np.ones(4, bool), valid=res.valid, failure_reason=res.failure_reason,
+    )
+    hidden = {k: np.float64(v) for k, v in mat.hidden().items()}
+    if cfg.solver.rigid_plastic:
+        from pbdata.generators.mpm.sim import RIGID_PLASTIC_E_PA
+
+        hidden["young_modulus_pa"] = np.float64(RIGID_PLASTIC_E_PA)
+    hidden.update(
+        target_load_kn=np.float64(sp.target_load_kn), peak_force_raw_kn=np.float64(res.peak_force_raw_kn),
+        hold_load_kg=np.float64(res.hold_load_kg), hold_force_z_kn=np.float64(res.hold_force_z_kn),
+        drag_travel_m=np.float64(res.drag_travel_m), unloaded_m3=np.float64(res.unloaded_m3),
+        particle_volume_l=np.float64(cfg.solver.particle_volume_l), dynamic_count=np.int64(res.dynamic_count),
+        boundary_motion_m=np.float64(res.boundary_motion_m), steps=np.int64(res.steps),
+        settle_floor_force_ratio=np.float64(settled["floor_force_ratio"]), settle_s=np.float64(settled["settle_s"]),
+    )
+    if cfg.record_timing:
+        hidden["scoop_wall_s"] = np.float64(res.wall_s)
+    return Record(values, hidden)
+
+
+def _bar(total: int, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="scoop", disable=not enabled, leave=False, position=1)
+
+
+__all__ = ["HIDDEN_FIELDS", "REMOVED", "build_scene", "plan", "run_segment", "scene_seed"]

@@ -1,0 +1,534 @@
+"""Newton ``SolverImplicitMPM`` scene: a settled granular pile, the floor, a kinematic bucket.
+
+``MpmScene`` owns one Newton model (particles of one material group, the rigid floor, the
+bucket body) and exposes the verbs the collection needs: ``settle``, ``scoop`` (one
+complete scoop with its measurements) and ``scan``. ``scoop`` runs named stages:
+``_activate`` (active region), ``_drive`` (controller + solver steps + per-step force and
+sweep records), ``_unload``, ``_relax`` (bucket parked) and ``_measure``.
+
+Force on the bucket = sum of its collider impulses / dt (``collect_collider_impulses``),
+reduced on the device every step. Payload = mass of the live particles in the counting box
+(bucket frame, pose at the end of the step) / reference density.
+
+This module imports warp and newton at import time; pbdata imports it only inside functions.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pbdata.generators.mpm.config import MpmConfig
+from pbdata.generators.mpm.controller import G_MPS2, ScoopPlan, Trajectory, sample_map
+from pbdata.generators.mpm.materials import Material
+from pbdata.generators.mpm.scene import (
+    DYNAMIC,
+    INACTIVE,
+    REMOVED,
+    active_status,
+    crop_scan,
+    world_scan,
+)
+from pbdata.schema import CropGrid
+
+RIGID_PLASTIC_E_PA = 1.0e15
+"""Young's modulus of the inelastic limit [Pa]. Newton treats E >= 1e12 as rigid, but 1e12 in float32
+is 999999995904 < 1e12 and would still take the (slower) compliant path; Newton's default is 1e15."""
+
+
+def default_cache_dir() -> str:
+    """Warp kernel cache: $WARP_CACHE_PATH, else <repo>/.warp_cache for a source checkout."""
+    if os.environ.get("WARP_CACHE_PATH"):
+        return os.environ["WARP_CACHE_PATH"]
+    root = Path(__file__).resolve().parents[3]
+    if (root / "pyproject.toml").is_file():
+        return str(root / ".warp_cache")
+    return str(Path.home() / ".cache" / "pilebelief" / "warp")
+
+
+def setup_warp(cache_dir: str | None = None):
+    """Import and initialise warp with an explicit kernel cache directory; return the module."""
+    import warp as wp
+
+    wp.config.quiet = True
+    if wp.config.kernel_cache_dir is None:  # honoured by wp.init(); kept if the caller set one
+        wp.config.kernel_cache_dir = os.path.realpath(cache_dir or default_cache_dir())
+    wp.init()
+    return wp
+
+
+@dataclasses.dataclass
+class ScoopResult:
+    """Measurements of one scoop (SI units; outcome channels NaN when the scoop failed)."""
+
+    valid: bool
+    failure_reason: str
+    bucket_volume_m3: float
+    peak_force_kn: float
+    """Peak of the 50 ms moving-average force magnitude on the bucket [kN]."""
+    peak_force_raw_kn: float
+    """Peak of the per-step force magnitude [kN]."""
+    boundary_flow_m3: float
+    failure_volume_m3: float
+    hold_load_kg: float
+    """Mass in the counting box at the end of the hold [kg]."""
+    hold_force_z_kn: float
+    """Mean downward force on the bucket over the second half of the hold [kN]."""
+    drag_travel_m: float
+    unloaded_m3: float
+    """Volume removed from the scene when the bucket was emptied [m3]."""
+    dynamic_count: int
+    boundary_motion_m: float
+    """Largest displacement of dynamic particles near the kinematic shell [m]."""
+    steps: int
+    solver_s: float
+    """Wall time inside Newton's step and project_outside [s]."""
+    wall_s: float
+    """Wall time of the whole scoop, measurement included [s]."""
+    force_n: np.ndarray
+    """(steps, 3) per-step force of the material on the bucket [N]."""
+    phase: np.ndarray
+    """(steps,) index into Trajectory.PHASES of each step."""
+
+
+class MpmScene:
+    """One pile of one material group in one Newton model, with a kinematic bucket."""
+
+    def __init__(self, cfg: MpmConfig, material: Material, positions_m: np.ndarray, side_m: float,
+                 cache_dir: str | None = None):
+        wp = setup_warp(cache_dir)
+        import newton
+        from newton.solvers import SolverImplicitMPM
+
+        from pbdata.generators.mpm import _kernels
+
+        self._wp, self._newton, self._k = wp, newton, _kernels
+        self.cfg, self.material, self.side_m = cfg, material, side_m
+        sc = cfg.solver
+        self.dt = sc.dt_s
+        self.spacing = sc.spacing_m
+        self.radius = 0.5 * self.spacing  # Newton volume = 8 r^3 = spacing^3
+        self.particle_mass = material.density_kg_m3 * self.spacing**3
+        n = len(positions_m)
+        if n == 0:
+            raise ValueError("positions_m must hold at least one particle, got 0")
+        self.n = n
+        self.device = wp.get_device(sc.device or None)
+
+        builder = newton.ModelBuilder()
+        SolverImplicitMPM.register_custom_attributes(builder)
+        builder.add_particles(
+            pos=[tuple(p) for p in positions_m.tolist()],
+            vel=[(0.0, 0.0, 0.0)] * n,
+            mass=[self.particle_mass] * n,
+            radius=[self.radius] * n,
+        )
+        self.park = self._park_pose()
+        self.body = builder.add_body(xform=self._wp_transform(*self.park), com=wp.vec3(0.0, 0.0, 0.0),
+                                     lock_inertia=True, is_kinematic=True, label="bucket")
+        shape_cfg = newton.ModelBuilder.ShapeConfig(mu=sc.bucket_friction, density=0.0)
+        for centre, half in self._plates():
+            builder.add_shape_box(self.body, xform=wp.transform(wp.vec3(*centre), wp.quat_identity()),
+                                  hx=half[0], hy=half[1], hz=half[2], cfg=shape_cfg)
+        builder.add_ground_plane(cfg=newton.ModelBuilder.ShapeConfig(mu=sc.ground_friction))
+        model = builder.finalize(device=self.device)
+        model.mpm.friction.fill_(material.friction_mu)
+        model.mpm.young_modulus.fill_(RIGID_PLASTIC_E_PA if sc.rigid_plastic else material.young_modulus_pa)
+        model.mpm.poisson_ratio.fill_(material.poisson_ratio)
+        model.mpm.yield_stress.fill_(material.yield_stress_pa)
+        model.mpm.tensile_yield_ratio.fill_(0.0)
+        self.model = model
+
+        mc = SolverImplicitMPM.Config()
+        mc.voxel_size = sc.voxel_m
+        mc.max_iterations = sc.max_iterations
+        mc.tolerance = sc.tolerance
+        mc.collider_basis = sc.collider_basis
+        mc.strain_basis = sc.strain_basis
+        self.solver = SolverImplicitMPM(model, mc)
+        self.state_0, self.state_1 = model.state(), model.state()
+        index = self.solver.collider_body_index.numpy()
+        self.bucket_collider = int(np.nonzero(index == self.body)[0][0])
+        self.ground_collider = int(np.nonzero(index == -1)[0][0])
+
+        self.status = np.full(n, DYNAMIC, np.int8)
+        self._mass_true = wp.full(n, self.particle_mass, dtype=float, device=self.device)
+        self._live = wp.ones(n, dtype=wp.int32, device=self.device)
+        self._inside = wp.zeros(n, dtype=wp.int32, device=self.device)
+        self._swept = wp.zeros(n, dtype=wp.int32, device=self.device)
+        self._total = wp.zeros(1, dtype=float, device=self.device)
+        self._force = wp.zeros(1, dtype=wp.vec3, device=self.device)
+        self._ground = wp.zeros(1, dtype=wp.vec3, device=self.device)
+        self._pose = self.park
+        self._set_bucket(self.park, self.park)
+
+    # ---------------------------------------------------------------- geometry
+    def _plates(self) -> list[tuple[tuple[float, float, float], tuple[float, float, float]]]:
+        """(centre, half extents) of the floor, back and side plates in the bucket frame."""
+        b = self.cfg.bucket
+        L, W, H, t = b.inner_length_m, b.inner_width_m, b.inner_height_m, b.wall_m
+        return [
+            ((0.5 * (L - t), 0.0, -H - 0.5 * t), (0.5 * (L + t), 0.5 * W + t, 0.5 * t)),  # floor
+            ((-0.5 * t, 0.0, -0.5 * (H + t)), (0.5 * t, 0.5 * W + t, 0.5 * (H + t))),  # back
+            ((0.5 * (L - t), 0.5 * (W + t), -0.5 * (H + t)), (0.5 * (L + t), 0.5 * t, 0.5 * (H + t))),  # left
+            ((0.5 * (L - t), -0.5 * (W + t), -0.5 * (H + t)), (0.5 * (L + t), 0.5 * t, 0.5 * (H + t))),  # right
+        ]
+
+    def count_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """Counting box (lo, hi) in the bucket frame: the cavity grown by count_pad_m into the walls."""
+        b = self.cfg.bucket
+        p = b.count_pad_m
+        lo = np.array([-p, -0.5 * b.inner_width_m - p, -b.inner_height_m - p])
+        hi = np.array([b.inner_length_m, 0.5 * b.inner_width_m + p, 0.0])
+        return lo, hi
+
+    def hull_box(self) -> tuple[np.ndarray, np.ndarray]:
+        """The bucket's bounding box grown by one voxel (sweep marking, unloading)."""
+        b, v = self.cfg.bucket, self.cfg.solver.voxel_m
+        lo = np.array([-b.wall_m - v, -0.5 * b.inner_width_m - b.wall_m - v, -b.inner_height_m - b.wall_m - v])
+        hi = np.array([b.inner_length_m + v, 0.5 * b.inner_width_m + b.wall_m + v, v])
+        return lo, hi
+
+    def _park_pose(self) -> tuple[np.ndarray, float, float]:
+        """Far above the task region: no grid node near it, so the collider costs nothing."""
+        return np.array([15.0, 15.0, 12.0]), 0.0, 0.0
+
+    def _wp_transform(self, hinge: np.ndarray, heading: float, pitch: float):
+        wp = self._wp
+        return wp.transform(wp.vec3(*map(float, hinge)), wp.quat(*_quat(heading, pitch)))
+
+    def _set_bucket(self, pose0, pose1) -> None:
+        """Bucket at pose0 at the start of the step, moving to pose1 by its end (body_q, body_qd)."""
+        (h0, yaw0, p0), (h1, _yaw1, p1) = pose0, pose1
+        q0 = np.concatenate([h0, _quat(yaw0, p0)])[None]
+        q1 = np.concatenate([h1, _quat(yaw0, p1)])[None]
+        axis = np.array([-math.sin(yaw0), math.cos(yaw0), 0.0])
+        qd = np.concatenate([(h1 - h0) / self.dt, axis * (p1 - p0) / self.dt])[None]
+        self.state_0.body_q.assign(q0.astype(np.float32))
+        self.state_0.body_qd.assign(qd.astype(np.float32))
+        self.state_1.body_q.assign(q1.astype(np.float32))
+        self.state_1.body_qd.assign(qd.astype(np.float32))
+        self._pose = pose1
+
+    # ------------------------------------------------------------------ access
+    def positions(self) -> np.ndarray:
+        """(N, 3) particle positions [m], a copy (on CPU warp's .numpy() is a view)."""
+        return self.state_0.particle_q.numpy().astype(np.float64, copy=True)
+
+    def velocities(self) -> np.ndarray:
+        return self.state_0.particle_qd.numpy().astype(np.float64, copy=True)
+
+    def terrain(self) -> np.ndarray:
+        """Positions of the particles still in the scene (not unloaded)."""
+        return self.positions()[self.status != REMOVED]
+
+    def scan(self, transform: np.ndarray, grid: CropGrid | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(33, 25) crop height map and validity at ``transform`` (see scene.crop_scan)."""
+        return crop_scan(self.terrain(), self.radius, transform, self.side_m, grid)
+
+    def world_map(self, grid: CropGrid | None = None) -> np.ndarray:
+        return world_scan(self.terrain(), self.radius, grid)
+
+    @property
+    def dynamic_mass_kg(self) -> float:
+        return float((self.status == DYNAMIC).sum()) * self.particle_mass
+
+    # ------------------------------------------------------------------- steps
+    def _step(self, record_force: bool = True) -> float:
+        """One solver step (and projection out of colliders); returns its wall time [s]."""
+        wp = self._wp
+        t0 = time.perf_counter()
+        self.solver.step(self.state_0, self.state_1, None, None, self.dt)
+        if self.cfg.solver.project_outside:
+            self.solver.project_outside(self.state_1, self.state_1, self.dt)
+        if self._timing_sync:
+            wp.synchronize_device(self.device)
+        t1 = time.perf_counter()
+        if record_force:
+            imp, _pos, ids = self.solver.collect_collider_impulses(self.state_1)
+            m = imp.shape[0]
+            if m:
+                wp.launch(self._k.accumulate_collider_force, dim=m, device=self.device,
+                          inputs=[imp, ids, self.bucket_collider, 1.0 / self.dt, self._slot, self._force])
+                wp.launch(self._k.accumulate_collider_force, dim=m, device=self.device,
+                          inputs=[imp, ids, self.ground_collider, 1.0 / self.dt, self._slot, self._ground])
+        self.state_0, self.state_1 = self.state_1, self.state_0
+        return t1 - t0
+
+    _timing_sync = False
+    _slot = 0
+
+    def _alloc_history(self, steps: int) -> None:
+        wp = self._wp
+        if self._force.shape[0] < steps:
+            self._force = wp.zeros(steps, dtype=wp.vec3, device=self.device)
+            self._ground = wp.zeros(steps, dtype=wp.vec3, device=self.device)
+        else:
+            self._force.zero_()
+            self._ground.zero_()
+        self._slot = 0
+
+    def _box_mass(self, lo: np.ndarray, hi: np.ndarray) -> tuple[float, np.ndarray]:
+        """Mass of live particles in a bucket-frame box at the current pose [kg], and the mask."""
+        wp = self._wp
+        hinge, yaw, pitch = self._pose
+        inv = wp.transform_inverse(self._wp_transform(hinge, yaw, pitch))
+        self._total.zero_()
+        wp.launch(self._k.box_mass, dim=self.n, device=self.device,
+                  inputs=[self.state_0.particle_q, self._mass_true, self._live, inv, wp.vec3(*lo), wp.vec3(*hi)],
+                  outputs=[self._inside, self._total])
+        return float(self._total.numpy()[0]), self._inside.numpy().astype(bool, copy=True)
+
+    def _mark_swept(self) -> None:
+        wp = self._wp
+        hinge, yaw, pitch = self._pose
+        lo, hi = self._hull
+        inv = wp.transform_inverse(self._wp_transform(hinge, yaw, pitch))
+        wp.launch(self._k.mark_in_box, dim=self.n, device=self.device,
+                  inputs=[self.state_0.particle_q, inv, wp.vec3(*lo), wp.vec3(*hi), self._swept])
+
+    def set_status(self, status: np.ndarray) -> None:
+        """Apply per-particle DYNAMIC / KINEMATIC / INACTIVE / REMOVED (see ActiveConfig)."""
+        newton = self._newton
+        self.status = status.astype(np.int8, copy=True)
+        mass = np.where(status == DYNAMIC, self.particle_mass, 0.0).astype(np.float32)
+        active = int(newton.ParticleFlags.ACTIVE)
+        flags = self.model.particle_flags.numpy().copy()
+        off = (status == INACTIVE) | (status == REMOVED)
+        flags = np.where(off, flags & ~active, flags | active).astype(np.int32)
+        self.model.particle_mass.assign(mass)
+        self.model.particle_inv_mass.assign(np.where(mass > 0, 1.0 / np.maximum(mass, 1e-30), 0.0).astype(np.float32))
+        self.model.particle_flags.assign(flags)
+        qd = self.state_0.particle_qd.numpy().copy()
+        qd[status != DYNAMIC] = 0.0
+        self.state_0.particle_qd.assign(qd)
+        self._live.assign((status != REMOVED).astype(np.int32))
+        self.solver.notify_model_changed(newton.ModelFlags.MODEL_PROPERTIES)
+
+    # ------------------------------------------------------------------ settle
+    def settle(self) -> dict[str, float]:
+        """Step with the bucket parked until the floor carries M g and the pile is at rest.
+
+        Raises RuntimeError when the 0.1 s mean floor force is not within settle_force_tol of
+        M g (issue 7: 1 %) with every particle slower than settle_speed_mps by settle_max_s.
+        """
+        sc = self.cfg.scene
+        window = max(1, int(round(0.1 / self.dt)))
+        max_steps = int(round(sc.settle_max_s / self.dt))
+        min_steps = int(round(sc.settle_min_s / self.dt))
+        self._alloc_history(max_steps + 1)
+        self._set_bucket(self.park, self.park)
+        weight_n = self.dynamic_mass_kg * G_MPS2
+        ratio, speed = math.nan, math.nan
+        for k in range(1, max_steps + 1):
+            self._step()
+            self._slot += 1
+            if k >= max(min_steps, window) and k % window == 0:
+                fz = self._ground[k - window:k].numpy()[:, 2]
+                ratio = float(-fz.mean() / weight_n)
+                speed = float(np.abs(self.velocities()[self.status == DYNAMIC]).max())
+                if abs(ratio - 1.0) <= 0.5 * sc.settle_force_tol and speed <= sc.settle_speed_mps:
+                    return {"settle_s": k * self.dt, "floor_force_ratio": ratio, "max_speed_mps": speed}
+        if abs(ratio - 1.0) <= sc.settle_force_tol and speed <= sc.settle_speed_mps:
+            return {"settle_s": max_steps * self.dt, "floor_force_ratio": ratio, "max_speed_mps": speed}
+        raise RuntimeError(
+            f"pile did not settle within settle_max_s={sc.settle_max_s} s: floor force / M g = {ratio:.4f} "
+            f"(tolerance {sc.settle_force_tol}), max speed {speed:.3f} m/s (limit {sc.settle_speed_mps})"
+        )
+
+    # ------------------------------------------------------------------- scoop
+    def scoop(self, plan: ScoopPlan, world_map: np.ndarray, grid: CropGrid | None = None,
+              timing_sync: bool = False) -> ScoopResult:
+        """Run one complete scoop from the parked bucket; unload, relax and measure."""
+        t_start = time.perf_counter()
+        grid = grid or CropGrid()
+        self._timing_sync = timing_sync
+        pre_q = self.positions()
+        removed_before = self.status == REMOVED
+        self._activate(plan)
+        traj = Trajectory(plan, self._surface(plan, world_map, grid), self.cfg.controller, self.cfg.bucket)
+        drive = self._drive(plan, traj)
+        unloaded = self._unload()
+        solver_s = drive["solver_s"] + self._relax()
+        post_q = self.positions()
+        stay = ~removed_before & ~unloaded
+        return self._measure(plan, drive, unloaded, stay, pre_q, post_q, solver_s, time.perf_counter() - t_start)
+
+    def _surface(self, plan: ScoopPlan, world_map: np.ndarray, grid: CropGrid):
+        """Pre-scoop surface along the heading: u [m] -> height [m], averaged across the bucket width."""
+        c, s = math.cos(plan.heading_rad), math.sin(plan.heading_rad)
+        half = 0.5 * self.cfg.bucket.inner_width_m
+        lines = (-half, 0.0, half)
+
+        def surface(u: np.ndarray) -> np.ndarray:
+            u = np.atleast_1d(u)
+            z = np.zeros(u.shape)
+            for v in lines:
+                pts = np.stack([plan.entry_x_m + u * c - v * s, plan.entry_y_m + u * s + v * c], axis=1)
+                z += sample_map(world_map, grid.world_cell_m, pts)
+            return z / len(lines)
+
+        return surface
+
+    def _activate(self, plan: ScoopPlan) -> None:
+        """Choose the dynamic region for this scoop (ActiveConfig); zero the sweep marks."""
+        a = self.cfg.active
+        removed = self.status == REMOVED
+        if a.enabled:
+            rect = plan.swept_rect(self.cfg.controller, self.cfg.bucket)
+            status = active_status(self.positions(), plan.transform, rect, a.margin_m, a.shell_m, removed)
+        else:
+            status = np.where(removed, REMOVED, DYNAMIC).astype(np.int8)
+        if not np.array_equal(status, self.status):
+            self.set_status(status)
+        self._swept.zero_()
+        self._hull = self.hull_box()
+
+    def _drive(self, plan: ScoopPlan, traj: Trajectory) -> dict:
+        """Controller + solver loop: approach .. retreat. Returns the drive record."""
+        c = self.cfg.controller
+        cap = int(math.ceil(_duration_bound_s(plan, c) / self.dt)) + 1
+        self._alloc_history(cap)
+        count_lo, count_hi = self.count_box()
+        smooth = max(1, int(round(c.force_smooth_s / self.dt)))
+        hold_from, hold_load, failure = None, math.nan, ""
+        hinge, pitch = traj.pose()
+        start = (hinge, plan.heading_rad, pitch)
+        self._set_bucket(start, start)  # teleport from the park pose to the approach start
+        solver_s, k, phases = 0.0, 0, []
+        while not traj.done:
+            if k >= cap:
+                failure = "step_budget"
+                break
+            phase = traj.phase
+            phases.append(Trajectory.PHASES.index(phase))
+            p0 = (hinge, plan.heading_rad, pitch)
+            traj.advance(self.dt)
+            hinge, pitch = traj.pose()
+            self._set_bucket(p0, (hinge, plan.heading_rad, pitch))
+            solver_s += self._step()
+            self._mark_swept()
+            self._slot += 1
+            k += 1
+            if phase == "hold" and hold_from is None:
+                hold_from = k - 1
+            if phase == "hold" and traj.phase != "hold":  # the hold just ended: weigh
+                hold_load, _ = self._box_mass(count_lo, count_hi)
+                hold_to = k
+            if c.load_check_steps and k % c.load_check_steps == 0:
+                if traj.phase == "drag":
+                    load, _ = self._box_mass(count_lo, count_hi)
+                    if load * G_MPS2 / 1000.0 >= c.curl_load_frac * plan.target_load_kn:
+                        traj.stop_phase()
+                elif traj.phase == "retreat" and k >= smooth:
+                    f = self._force[k - smooth:k].numpy().mean(axis=0)
+                    if math.hypot(f[0], f[1]) / 1000.0 > c.retreat_force_limit_kn:
+                        failure = "incomplete_retreat"
+                        break
+            if not np.all(np.isfinite(hinge)):
+                failure = "controller_error"
+                break
+        force = self._force[:k].numpy().astype(np.float64, copy=True)
+        hold_fz = math.nan
+        if hold_from is not None and not math.isnan(hold_load):
+            mid = hold_from + (hold_to - hold_from) // 2
+            hold_fz = float(-force[mid:hold_to, 2].mean() / 1000.0)
+        return {"force_n": force, "steps": k, "failure": failure, "hold_load_kg": hold_load, "hold_fz_kn": hold_fz,
+                "drag_travel_m": traj.drag_travel_m(), "solver_s": solver_s, "phase": np.array(phases, np.int8)}
+
+    def _unload(self) -> np.ndarray:
+        """Empty the bucket where it stopped: its particles leave the scene. Returns their mask."""
+        lo, hi = self._hull
+        _mass, inside = self._box_mass(lo, hi)
+        if inside.any():
+            status = self.status.copy()
+            status[inside] = REMOVED
+            self.set_status(status)
+        return inside
+
+    def _relax(self) -> float:
+        """Park the bucket and let the scene come to rest for post_settle_s; returns solver time."""
+        self._set_bucket(self.park, self.park)
+        t = 0.0
+        for _ in range(int(round(self.cfg.controller.post_settle_s / self.dt))):
+            t += self._step(record_force=False)
+        return t
+
+    def _measure(self, plan, drive, unloaded, stay, pre_q, post_q, solver_s, wall_s) -> ScoopResult:
+        """Outcomes from the drive record and particle identity (stay: in the scene before and after)."""
+        c, rho = self.cfg.controller, self.material.density_kg_m3
+        vol = self.particle_mass / rho  # reference volume of one particle [m3]
+        force = drive["force_n"]
+        mag = np.linalg.norm(force, axis=1) if len(force) else np.zeros(1)
+        w = max(1, int(round(c.force_smooth_s / self.dt)))
+        kernel = np.ones(w) / w
+        smooth = np.linalg.norm(np.stack([np.convolve(force[:, j], kernel, mode="valid") for j in range(3)], 1), axis=1) \
+            if len(force) >= w else mag
+        finite = np.all(np.isfinite(post_q))
+        failure = drive["failure"] or ("solver_divergence" if not finite else "")
+        in_pre = _in_crop(pre_q, plan.transform)
+        in_post = _in_crop(post_q, plan.transform)
+        swept = self._swept.numpy().astype(bool, copy=True)
+        moved = np.linalg.norm(post_q - pre_q, axis=1) > self.cfg.solver.voxel_m
+        q_m3 = float((stay & (in_pre != in_post)).sum()) * vol
+        r_m3 = float((stay & ~swept & moved).sum()) * vol
+        watch = self._watch_mask(plan, pre_q)
+        boundary = float(np.linalg.norm(post_q - pre_q, axis=1)[watch].max()) if watch.any() else 0.0
+        valid = not failure
+        nan = math.nan
+        return ScoopResult(
+            valid=valid, failure_reason=failure,
+            bucket_volume_m3=drive["hold_load_kg"] / rho if valid else nan,
+            peak_force_kn=float(smooth.max()) / 1000.0 if valid else nan,
+            peak_force_raw_kn=float(mag.max()) / 1000.0,
+            boundary_flow_m3=q_m3 if valid else nan,
+            failure_volume_m3=r_m3 if valid else nan,
+            hold_load_kg=drive["hold_load_kg"], hold_force_z_kn=drive["hold_fz_kn"],
+            drag_travel_m=drive["drag_travel_m"], unloaded_m3=float(unloaded.sum()) * vol,
+            dynamic_count=int((self.status == DYNAMIC).sum() + unloaded.sum()), boundary_motion_m=boundary,
+            steps=drive["steps"], solver_s=solver_s, wall_s=wall_s, force_n=force, phase=drive["phase"],
+        )
+
+    def _watch_mask(self, plan: ScoopPlan, q: np.ndarray) -> np.ndarray:
+        """Dynamic particles within watch_m of the kinematic shell."""
+        a = self.cfg.active
+        if not a.enabled:
+            return np.zeros(self.n, bool)
+        from pbdata.generators.mpm.scene import action_frame
+
+        u, v = action_frame(q[:, :2], plan.transform)
+        u0, u1, v0, v1 = plan.swept_rect(self.cfg.controller, self.cfg.bucket)
+        dist = np.maximum(np.maximum(np.maximum(u0 - u, u - u1), 0.0), np.maximum(np.maximum(v0 - v, v - v1), 0.0))
+        return (self.status == DYNAMIC) & (dist > a.margin_m - a.watch_m)
+
+
+def _in_crop(q: np.ndarray, transform: np.ndarray, grid: CropGrid | None = None) -> np.ndarray:
+    """Particles whose (x, y) lies in the 5 x 5 m action-frame crop."""
+    from pbdata.generators.mpm.scene import action_frame
+
+    grid = grid or CropGrid()
+    u, v = action_frame(q[:, :2], transform)
+    u1 = grid.u0_m + 32 * grid.du_m
+    v1 = grid.v0_m + 24 * grid.dv_m
+    return (u >= grid.u0_m) & (u <= u1) & (v >= grid.v0_m) & (v <= v1)
+
+
+def _duration_bound_s(plan: ScoopPlan, c) -> float:
+    """Generous upper bound on the scoop duration: every phase at full length, plus ramps [s]."""
+    lin = c.approach_distance_m + c.approach_height_m + 2 * plan.depth_m + plan.travel_m + c.lift_m + c.retreat_m
+    vmin = min(c.approach_speed_mps, c.penetration_speed_mps, plan.speed_mps, c.lift_speed_mps, c.retreat_speed_mps)
+    t = lin / vmin + plan.curl_deg / c.curl_rate_dps + c.hold_s + 7 * (5.0 / c.accel_mps2)
+    return 2.0 * t + 1.0
+
+
+def _quat(heading: float, pitch: float) -> np.ndarray:
+    """Quaternion (x, y, z, w) of yaw(heading) * pitch-about-y."""
+    ch, sh = math.cos(0.5 * heading), math.sin(0.5 * heading)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    # (0, 0, sh, ch) * (0, sp, 0, cp)
+    return np.array([-sh * sp, ch * sp, sh * cp, ch * cp])

@@ -1,0 +1,151 @@
+"""MiniSlope panels: matched groups, determinism, panel structure, learnability, CLI."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pbdata import generate
+from pbdata.cli import main as pbdata_main
+from pbdata.generators.minislope import panels
+from pbdata.store import Store
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory):
+    """Every panel at smoke scale, generated once through the CLI."""
+    root = tmp_path_factory.mktemp("panels")
+    out = {}
+    for panel in panels.PANELS:
+        path = root / f"{panel}.zarr"
+        assert pbdata_main(["generate", "minislope", "--panel", panel, "--scale", "smoke", "--out", str(path),
+                            "--no-progress"]) == 0
+        out[panel] = Store.open(path)
+    return out
+
+
+@pytest.mark.parametrize("panel", panels.PANELS)
+def test_every_panel_validates(stores, panel):
+    """Each smoke panel is a valid store with the sizes the panel declares."""
+    store = stores[panel]
+    assert store.validate() == []
+    idx = store.index()
+    sizes = panels.sizes(panel, "smoke")
+    targets = idx[idx.matched_group >= 0] if panel in ("ablation", "tiles", "decision", "ambiguity") else None
+    if targets is not None:
+        got = targets.groupby("split").size().to_dict()
+        want = {k: (-(-v // panels.GROUP_SIZE) * panels.GROUP_SIZE if panel != "ambiguity" else 2)
+                for k, v in sizes.items()}
+        assert got == want
+
+
+@pytest.mark.parametrize("panel", ["ablation", "tiles", "decision"])
+def test_matched_groups_identical_inputs_different_outcomes(stores, panel):
+    """Within a matched group the current crop, mask and action are identical to the bit,
+    while outcomes and hidden response differ."""
+    store = stores[panel]
+    idx = store.index()
+    targets = idx[idx.matched_group >= 0]
+    for _, grp in targets.groupby("matched_group"):
+        rec = grp.index.to_numpy()
+        assert len(rec) == panels.GROUP_SIZE
+        for name in ("pre_height_m", "pre_valid", "action", "action_to_world"):
+            a = store.read(name, rec)
+            assert all(np.array_equal(a[0], x, equal_nan=True) for x in a[1:]), name
+        v = store.read("outcome", rec)[:, 0]
+        assert np.ptp(v) > 0.0
+        assert np.ptp(store.read_hidden("cutting_kpa", rec)) > 0.0
+        assert not np.array_equal(store.read("post_height_m", rec)[0], store.read("post_height_m", rec)[1],
+                                  equal_nan=True) or np.ptp(store.read("outcome", rec)[:, 1]) > 0
+
+
+def test_history_records_precede_targets(stores):
+    """A matched target is the last scoop of its episode, after HISTORY_SCOOPS history scoops."""
+    idx = stores["ablation"].index()
+    t = idx[idx.matched_group >= 0]
+    assert (t.scoop_index == panels.HISTORY_SCOOPS + 1).all()
+    assert (idx[idx.matched_group < 0].scoop_index <= panels.HISTORY_SCOOPS).all()
+
+
+def test_same_seed_same_hash_other_seed_differs(tmp_path, stores):
+    """Generation is deterministic by seed."""
+    a = generate.run(panels.plan("decision", "smoke", 0), tmp_path / "a.zarr", progress=False)
+    assert a.content_hash == stores["decision"].content_hash
+    b = generate.run(panels.plan("decision", "smoke", 1), tmp_path / "b.zarr", progress=False)
+    assert b.content_hash != a.content_hash
+
+
+def test_tiles_validation_clusters_disjoint(stores):
+    """Eight validation geometry-position clusters, none used in training."""
+    idx = stores["tiles"].index()
+    train = set(idx[idx.split == "train"].scenario)
+    val = set(idx[idx.split == "val"].scenario)
+    assert len(val) == 8 and not train & val
+
+
+def test_decision_candidates_share_the_pre_action_world(stores):
+    """7 candidates per state; candidate 0 is the executed action and carries its outcome."""
+    store = stores["decision"]
+    idx = store.index()
+    rec = idx.index[idx.matched_group >= 0].to_numpy()
+    acts, outs = store.read("candidate_action", rec), store.read("candidate_outcome", rec)
+    assert acts.shape == (len(rec), 7, 8)
+    np.testing.assert_array_equal(acts[:, 0], store.read("action", rec))
+    np.testing.assert_array_equal(outs[:, 0], store.read("outcome", rec))
+    # all candidates start at the same entry and heading; their parameters differ
+    np.testing.assert_array_equal(acts[:, :, [0, 1, 6, 7]], np.repeat(acts[:, :1, [0, 1, 6, 7]], 7, 1))
+    assert (np.ptp(outs[:, :, 0], axis=1) > 0).all()
+
+
+def test_revisit_pairs_share_disturbance_and_target(stores):
+    """Validation pairs: same first scoop and target action, gaps 1 and 20."""
+    store = stores["revisit"]
+    idx = store.index()
+    val = idx[idx.split == "val"]
+    for _, grp in val.groupby("scene_seed"):
+        eps = [g for _, g in grp.groupby("episode_id")]
+        assert sorted(len(e) for e in eps) == [1 + 1 + 1, 1 + 20 + 1]
+        firsts = store.read("action", [e.index[0] for e in eps])
+        lasts = store.read("action", [e.index[-1] for e in eps])
+        np.testing.assert_array_equal(firsts[0], firsts[1])
+        np.testing.assert_array_equal(lasts[0], lasts[1])
+        # the revisit re-enters the disturbed region
+        np.testing.assert_allclose(lasts[0][6:], firsts[0][6:])
+
+
+def test_ambiguity_pair_meets_fig1(stores):
+    """Identical crop and action; bucket volumes differ by >= 0.3 m3; deformation and best candidate differ."""
+    store = stores["ambiguity"]
+    idx = store.index()
+    rec = idx.index[idx.matched_group >= 0].to_numpy()
+    assert len(rec) == 2
+    for name in ("pre_height_m", "pre_valid", "action"):
+        a = store.read(name, rec)
+        assert np.array_equal(a[0], a[1], equal_nan=True)
+    v = store.read("outcome", rec)[:, 0]
+    assert abs(v[0] - v[1]) >= 0.3
+    d = np.nan_to_num(store.read("post_height_m", rec) - store.read("pre_height_m", rec))
+    assert np.abs(d[0] - d[1]).max() > 0.02
+    u = panels.utility(store.read("candidate_outcome", rec), store.read("candidate_action", rec))
+    assert u[0].argmax() != u[1].argmax()
+
+
+def test_rollout_episodes_are_fresh_five_step(stores):
+    """Rollout episodes have exactly five scoops and no earlier history."""
+    idx = stores["rollout"].index()
+    assert (idx.groupby("episode_id").size() == panels.ROLLOUT_SCOOPS).all()
+    assert idx.groupby("episode_id").scoop_index.min().eq(1).all()
+
+
+def test_hidden_state_is_not_a_data_field(stores):
+    """Material parameters live only in hidden/."""
+    store = stores["ablation"]
+    assert {"repose_deg", "cohesion_kpa", "cutting_kpa", "density_kg_m3", "support_depth_m"} <= set(store.hidden_fields)
+    assert not set(store.hidden_fields) & set(store.fields)
+
+
+def test_worker_count_does_not_change_the_bytes(tmp_path, stores):
+    """One process and two processes write the same content hash."""
+    one = generate.run(panels.plan("ablation", "smoke", 0), tmp_path / "one.zarr", progress=False, workers=1)
+    two = generate.run(panels.plan("ablation", "smoke", 0), tmp_path / "two.zarr", progress=False, workers=2)
+    assert one.content_hash == two.content_hash == stores["ablation"].content_hash

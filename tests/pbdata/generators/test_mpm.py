@@ -1,0 +1,208 @@
+"""Newton/MPM generator: physical invariants on tiny scenes, failure records, hidden state, smoke store.
+
+Newton runs on warp's CPU device here; the first run compiles kernels into .warp_cache/
+(about a minute), later runs load them. Tests that simulate whole scoops are marked slow.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pbdata.generators.mpm.config import (
+    ControllerConfig,
+    SceneConfig,
+    SegmentSpec,
+    config_for_scale,
+    paper_segments,
+)
+from pbdata.generators.mpm.controller import CONTROLLER_NAMES, CONTROLLER_VISIBLE, TARGET_LOAD_INDEX
+from pbdata.generators.mpm.materials import GROUPS, REFERENCE_DENSITIES, mu_from_angle
+from pbdata.generators.mpm.scene import crop_scan, draw_heaps, lattice, pile_height
+
+
+def test_import_pbdata_does_not_import_newton_or_warp():
+    """Import pbdata and the mpm generator without loading newton or warp."""
+    code = ("import sys, pbdata, pbdata.generators.mpm, pbdata.generators.mpm.collect; "
+            "print(any(m.split('.')[0] in ('newton', 'warp') for m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_paper_collection_has_the_papers_counts():
+    """Plan 338 scoops in 37 segments, 35 scene groups, two waves, 15 m source only in 1400."""
+    segs = paper_segments()
+    assert len(segs) == 37
+    assert sum(s.scoop_count for s in segs) == 338
+    assert len({(s.source, s.scene_index) for s in segs}) == 35
+    assert {s.collection for s in segs} == {"initial", "added"}
+    assert {s.material_group for s in segs if s.source == "mpm-15m"} == {1400}
+    assert {s.material_group for s in segs} == set(REFERENCE_DENSITIES)
+    assert {s.task_side_m for s in segs} == {10.0, 15.0}
+    for key in {(s.source, s.scene_index) for s in segs}:  # a shared pile never mixes materials
+        assert len({s.material_group for s in segs if (s.source, s.scene_index) == key}) == 1
+
+
+def test_material_groups_co_vary_and_map_friction():
+    """Order the seven groups by density with friction and stiffness rising, Poisson ratio falling."""
+    mats = [GROUPS[g] for g in REFERENCE_DENSITIES]
+    for a, b in zip(mats, mats[1:]):
+        assert a.density_kg_m3 < b.density_kg_m3 and a.friction_deg < b.friction_deg
+        assert a.young_modulus_pa < b.young_modulus_pa and a.poisson_ratio > b.poisson_ratio
+    assert mu_from_angle(34.0) == pytest.approx(0.648, abs=1e-3)
+
+
+def test_config_round_trips_and_rejects_bad_values():
+    """Rebuild the config from its dict; name the field and value of a bad setting."""
+    cfg = config_for_scale("smoke")
+    assert type(cfg).from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="depth_m"):
+        ControllerConfig(depth_m=(0.5, 0.1))
+    with pytest.raises(ValueError, match="unknown keys"):
+        type(cfg).from_dict({**cfg.to_dict(), "bogus": 1})
+
+
+def test_lattice_fills_the_pile_at_the_reference_particle_volume():
+    """Tile the pile with particle cubes of 0.7787 L within one layer of its volume."""
+    cfg = config_for_scale("smoke")
+    rng = np.random.default_rng(0)
+    heaps = draw_heaps(rng, 3.6, cfg.scene, 30.0)
+    s = cfg.solver.spacing_m
+    q = lattice(heaps, 3.6, s)
+    assert s**3 == pytest.approx(0.7787e-3)
+    x = 15.0 - 1.8 + (np.arange(int(3.6 / s)) + 0.5) * s
+    gx, gy = np.meshgrid(x, x, indexing="ij")
+    volume = pile_height(heaps, gx, gy).sum() * s * s
+    assert len(q) * s**3 == pytest.approx(volume, rel=0.1)
+    h, valid = crop_scan(q, 0.5 * s, np.array([15.0, 15.0, 0.0]), 3.6)
+    assert h.shape == (33, 25) and valid.any() and np.nanmax(h) <= max(hp.height_m for hp in heaps) + s
+
+
+def test_controller_marks_only_the_target_load_invisible():
+    """Hide exactly the density-derived target load among the 24 controller parameters."""
+    assert len(CONTROLLER_NAMES) == 24 and CONTROLLER_NAMES[TARGET_LOAD_INDEX] == "target_load_kn"
+    assert CONTROLLER_VISIBLE.sum() == 23 and not CONTROLLER_VISIBLE[TARGET_LOAD_INDEX]
+
+
+# ----------------------------------------------------------------- Newton on CPU
+def _tiny_cfg(**controller):
+    """The smoke scene (one 0.5 m heap of ~800 particles, rigid-plastic) as a one-scoop segment."""
+    cfg = config_for_scale("smoke")
+    scene = cfg.scene
+    seg = SegmentSpec("mpm-test", "unit", 1850, "initial", 0, 1, 2.8)
+    ctrl = dataclasses.replace(cfg.controller, **controller) if controller else cfg.controller
+    return dataclasses.replace(cfg, scene=scene, controller=ctrl, segments=(seg,))
+
+
+@pytest.fixture(scope="module")
+def newton_ok():
+    pytest.importorskip("newton")
+    pytest.importorskip("warp")
+
+
+def test_tiny_scene_settles_with_floor_force_equal_to_weight(newton_ok):
+    """Settle a tiny pile until the floor carries M g within 1 % and nothing moves."""
+    from pbdata.generators.mpm.collect import build_scene, scene_seed
+
+    cfg = _tiny_cfg()
+    scene = build_scene(cfg, cfg.segments[0], scene_seed(0, cfg.segments[0]))
+    info = scene.settle()
+    assert abs(info["floor_force_ratio"] - 1.0) <= 0.01
+    assert info["max_speed_mps"] <= cfg.scene.settle_speed_mps
+    assert np.all(scene.positions()[:, 2] > -cfg.solver.voxel_m)
+
+
+@pytest.fixture(scope="module")
+def scooped(newton_ok):
+    """One complete scoop on the tiny scene (shared by the slow tests below)."""
+    from pbdata.generators.mpm.collect import build_scene, scene_seed
+    from pbdata.generators.mpm.controller import draw_scoop
+    from pbdata.schema import CropGrid
+
+    cfg = _tiny_cfg()
+    spec = cfg.segments[0]
+    scene = build_scene(cfg, spec, scene_seed(0, spec))
+    scene.settle()
+    n0 = scene.n
+    rng = np.random.default_rng(1)
+    wm = scene.world_map()
+    sp = draw_scoop(rng, wm, CropGrid().world_cell_m, 0.0, (15.0, 15.0), 2.8, 1850.0, cfg.controller)
+    res = scene.scoop(sp, wm)
+    return cfg, scene, res, n0
+
+
+@pytest.mark.slow
+def test_lifted_load_matches_vertical_force(scooped):
+    """Match the counted load of the lifted, held bucket to its vertical force / g within 10 %."""
+    _cfg, _scene, res, _n0 = scooped
+    assert res.valid, res.failure_reason
+    assert res.hold_load_kg > 50.0
+    assert res.hold_force_z_kn * 1000.0 / 9.81 == pytest.approx(res.hold_load_kg, rel=0.10)
+    assert res.bucket_volume_m3 == pytest.approx(res.hold_load_kg / 1850.0)
+
+
+@pytest.mark.slow
+def test_scoop_conserves_particles(scooped):
+    """Keep every particle: in the scene above the floor, or unloaded from the bucket."""
+    from pbdata.generators.mpm.scene import REMOVED
+
+    cfg, scene, res, n0 = scooped
+    q = scene.positions()
+    assert q.shape[0] == n0 and np.all(np.isfinite(q))
+    removed = scene.status == REMOVED
+    assert removed.sum() * scene.particle_mass / 1850.0 == pytest.approx(res.unloaded_m3)
+    assert np.all(q[~removed, 2] > -cfg.solver.voxel_m)
+    assert res.unloaded_m3 > 0.0 and math.isfinite(res.peak_force_kn) and res.peak_force_kn > 0.0
+    assert res.peak_force_raw_kn >= res.peak_force_kn
+
+
+@pytest.mark.slow
+def test_forced_failure_is_stored_invalid_with_nan_outcomes(newton_ok):
+    """Store a scoop whose retreat aborts as invalid, with its reason and NaN outcomes."""
+    from pbdata.generators.mpm.collect import run_segment
+
+    cfg = _tiny_cfg(retreat_force_limit_kn=0.0)
+    ep = run_segment(cfg, 0)
+    r = ep.records[0]
+    assert not r["valid"] and r["failure_reason"] == "incomplete_retreat"
+    assert np.all(np.isnan(r["outcome"])) and r["outcome_measured"].all()
+    assert r["pre_valid"].any()
+
+
+@pytest.mark.slow
+def test_smoke_collection_validates_and_hides_the_target(newton_ok, tmp_path):
+    """Write the smoke collection; validate it; keep the target load and materials out of model inputs."""
+    from pbdata import generate
+    from pbdata.dataset import TransitionView
+    from pbdata.generators.mpm import plan
+
+    p = plan("smoke", seed=0, progress=False)
+    store = generate.run(p, tmp_path / "mpm.zarr", progress=False)
+    assert store.validate() == []
+    idx = store.index()
+    assert store.n_episodes == 2 and set(idx["collection"]) == {"initial", "added"}
+    assert set(idx["material_group"]) == {1700, 1850}
+    target = store.read_hidden("target_load_kn")
+    assert np.all(target > 0)
+    assert np.allclose(store.read("controller")[:, TARGET_LOAD_INDEX], target, rtol=1e-6)
+    view = TransitionView(store, records=np.arange(store.n_records), window="recent")
+    if len(view):
+        batch = view.batch(np.arange(len(view)))
+        assert np.all(batch["controller"][:, TARGET_LOAD_INDEX] == 0)
+        assert np.all(batch["hist_controller"][..., TARGET_LOAD_INDEX] == 0)
+        inputs = np.concatenate([np.ravel(v) for k, v in batch.items() if not k.startswith("target")
+                                 and np.asarray(v).dtype.kind == "f"])
+        for name in ("target_load_kn", "density_kg_m3", "friction_mu", "young_modulus_pa"):
+            for value in store.read_hidden(name):
+                assert not np.any(np.isclose(inputs, value, rtol=1e-6, atol=0)), name
+
+
+def test_scene_config_rejects_bad_tolerance():
+    """Name settle_force_tol and its value when it is out of range."""
+    with pytest.raises(ValueError, match="settle_force_tol"):
+        SceneConfig(settle_force_tol=0.0)
