@@ -21,6 +21,8 @@ def _parser() -> argparse.ArgumentParser:
     info = sub.add_parser("info", help="summarise a store: counts, schema version, content hash")
     info.add_argument("store", help="path of a pbdata zarr store")
     info.add_argument("--json", action="store_true", help="print the summary as JSON")
+    info.add_argument("--signal", action="store_true",
+                      help="also report the matched panel's within-group R^2 of V and F (hidden oracle vs history)")
 
     val = sub.add_parser("validate", help="check a store fully; exit 0, or print one line per problem and exit 1")
     val.add_argument("store", help="path of a pbdata zarr store")
@@ -98,13 +100,22 @@ def _print_summary(s: dict) -> None:
         for k, n in s[key].items():
             print(f"  {k:<24} {n}")
     print(f"hidden fields   {', '.join(s['hidden_fields']) or '-'}")
+    if "signal" in s:
+        print("within-group held-out R^2 (0 = a current-only model's best):")
+        for k, v in s["signal"].items():
+            print(f"  {k:<22} {v:.3f}")
 
 
 def _run(args: argparse.Namespace) -> int:
     from pbdata.store import Store
 
     if args.command == "info":
-        summary = _summary(Store.open(args.store))
+        store = Store.open(args.store)
+        summary = _summary(store)
+        if args.signal:
+            from pbdata.generators.minislope.signal import signal_check
+
+            summary["signal"] = signal_check(store)
         print(json.dumps(summary, indent=2)) if args.json else _print_summary(summary)
         return 0
     if args.command == "validate":

@@ -117,13 +117,14 @@ def material_group(density_kg_m3: float) -> int:
     return int(min(REFERENCE_DENSITIES_KG_M3, key=lambda d: abs(d - density_kg_m3)))
 
 
-def plan(panel: str, scale: str = "smoke", seed: int = 0, cfg=None):
-    """The generation plan of one panel: see the module docstring."""
+def plan(panel: str, scale: str = "smoke", seed: int = 0, cfg=None, split_sizes: dict[str, int] | None = None):
+    """The generation plan of one panel (module docstring); ``split_sizes`` overrides the
+    scale's targets per split (recorded in the config, so resume and hashes stay exact)."""
     from pbdata.generate import Plan
     from pbdata.generators.minislope.config import MiniSlopeConfig
 
     cfg = cfg or MiniSlopeConfig()
-    split_sizes = sizes(panel, scale)
+    split_sizes = dict(split_sizes) if split_sizes is not None else sizes(panel, scale)
     units, per_unit = _units(panel, split_sizes)
     builder = _Builder(cfg, panel, seed)
     make = getattr(builder, f"_unit_{panel}")
@@ -353,7 +354,16 @@ class _Builder:
         return [self._episode(u, self._scene_seed(u), "rollout", split, scoops, w.material.density_kg_m3)]
 
     def _unit_revisit(self, u, split, k, per_unit):
-        rng = self._rng(u)
+        # a pile too small to act 5 m away from the disturbance is redrawn (deterministically)
+        for attempt in range(50):
+            try:
+                return self._revisit_attempt(u, split, per_unit, attempt)
+            except _NoFarAction:
+                continue
+        raise RuntimeError("revisit: 50 worlds in a row too small for a distant action; check the MiniSlope config")
+
+    def _revisit_attempt(self, u, split, per_unit, attempt):
+        rng = self._rng(u, 1000 + attempt) if attempt else self._rng(u)
         w = self.world.make_world(self.cfg, rng)
         first = self._scoop(w, self.physics.sample_action(w, self.cfg, rng), rng)
         a1 = first.action
@@ -393,7 +403,7 @@ class _Builder:
                 best, best_d = a, d
         if best_d >= floor_m:
             return best
-        raise RuntimeError(f"revisit: no feasible action {floor_m} m away from the disturbed region")
+        raise _NoFarAction(f"revisit: no feasible action {floor_m} m away from the disturbed region")
 
     def _unit_ambiguity(self, u, split, k, per_unit):
         """Search seeds in order for a pair meeting the Fig. 1 conditions (deterministic)."""
@@ -405,6 +415,10 @@ class _Builder:
                 # renumber to this unit so ids stay increasing whatever attempt succeeded
                 return [_renumber(ep, u * per_unit + j) for j, ep in enumerate(eps)]
         raise RuntimeError("ambiguity: no pair found in 400 attempts; check the MiniSlope config")
+
+
+class _NoFarAction(Exception):
+    """The pile leaves no feasible entry far enough from the revisited region."""
 
 
 def candidate_actions(action, action_cls) -> list:

@@ -149,3 +149,16 @@ def test_worker_count_does_not_change_the_bytes(tmp_path, stores):
     one = generate.run(panels.plan("ablation", "smoke", 0), tmp_path / "one.zarr", progress=False, workers=1)
     two = generate.run(panels.plan("ablation", "smoke", 0), tmp_path / "two.zarr", progress=False, workers=2)
     assert one.content_hash == two.content_hash == stores["ablation"].content_hash
+
+
+def test_panel_is_learnable_from_hidden_state_and_history(tmp_path):
+    """Within matched groups, an oracle given the hidden parameters, and a linear read of the
+    earlier outcomes, both predict V and F better than the group mean (R^2 > 0 held out)."""
+    from pbdata.generators.minislope.signal import signal_check
+
+    store = generate.run(panels.plan("ablation", "smoke", 3, split_sizes={"train": 240}), tmp_path / "s.zarr",
+                         progress=False)
+    s = signal_check(store)
+    assert s["groups"] == 60
+    assert s["V_r2_oracle"] > 0.3 and s["F_r2_oracle"] > 0.3
+    assert s["V_r2_history"] > 0.05 and s["F_r2_history"] > 0.05
