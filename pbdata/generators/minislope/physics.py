@@ -238,79 +238,83 @@ def _pairs(xa, xb, sa, sb, crit, half_gain, tol):
     return cnt, kmin, kmax
 
 
-@njit(cache=True, inline="always")
-def _y_row(hs, ss, r, R0, C0, W, e0, e1, o0, o1, crit, half_gain, tol):
-    """Y-edges (r, c)-(r + 1, c) for box columns: even columns E[e0:e1], then odd O (at o0:o1 of the row).
+_VECTOR_MIN = 16  # pairs per row segment from which slicing into vectorizable views pays off
 
-    Returns (toppled, cmin, cmax) in world columns. Each region row is [E | O]: E[j] is
-    column C0 + 2j, O[j] is column C0 + 2j + 1."""
-    we = (W + 1) >> 1
-    a, b = (r - R0) * W, (r + 1 - R0) * W
-    n1, k0, k1 = _pairs(hs[a + e0 : a + e1], hs[b + e0 : b + e1], ss[a + e0 : a + e1], ss[b + e0 : b + e1],
-                        crit, half_gain, tol)
-    n2, j0, j1 = _pairs(hs[a + o0 : a + o1], hs[b + o0 : b + o1], ss[a + o0 : a + o1], ss[b + o0 : b + o1],
-                        crit, half_gain, tol)
-    cmin, cmax = 1 << 30, -1
-    if n1 > 0:
-        cmin, cmax = C0 + 2 * (e0 + k0), C0 + 2 * (e0 + k1)
-    if n2 > 0:
-        cmin, cmax = min(cmin, C0 + 2 * (o0 - we + j0) + 1), max(cmax, C0 + 2 * (o0 - we + j1) + 1)
-    return n1 + n2, cmin, cmax
+
+@njit(cache=True, inline="always")
+def _pairs_at(hs, ss, ia, ib, m, crit, half_gain, tol):
+    """Topple the edges (hs[ia + k], hs[ib + k]), k < m, of the flat split arrays: (count, kmin, kmax).
+
+    Long segments run through contiguous views (vectorized); short ones index directly, which
+    avoids the cost of making views. Both give identical results (the edges are disjoint)."""
+    if m >= _VECTOR_MIN:
+        return _pairs(hs[ia : ia + m], hs[ib : ib + m], ss[ia : ia + m], ss[ib : ib + m], crit, half_gain, tol)
+    cnt = 0
+    kmin = 1 << 30
+    kmax = -1
+    for k in range(m):
+        na, nb, f = _topple(hs[ia + k], hs[ib + k], ss[ia + k], ss[ib + k], crit, half_gain, tol)
+        hs[ia + k] = na
+        hs[ib + k] = nb
+        if f > 0.0:
+            cnt += 1
+            kmin = min(kmin, k)
+            kmax = max(kmax, k)
+    return cnt, kmin, kmax
 
 
 @njit(cache=True, inline="always")
 def _y_block(hs, ss, r0, r1, c0, c1, first, R0, C0, W, crit, half_gain, tol):
     """Both y-edge classes of the box, rows of parity ``first`` first: changed (r0, r1, c0, c1).
 
-    Fused in one pass over the rows: at each row r of parity ``first`` the first-class edge
-    (r, r + 1) is toppled, then the second-class edge (r - 1, r), whose cells the first class
-    has then finished with; this equals running the two classes one after the other."""
+    Each region row is [E | O]: E[j] is column C0 + 2j, O[j] is column C0 + 2j + 1; a y-edge
+    row pairs E with E and O with O of rows r and r + 1. Fused in one pass over the rows: at
+    each row r of parity ``first`` the first-class edge row (r, r + 1) is toppled, then the
+    second-class edge row (r - 1, r), whose cells the first class has then finished with;
+    this equals running the two classes one after the other."""
     big = 1 << 30
     cr0, cr1, cc0, cc1 = big, -1, big, -1
     we = (W + 1) >> 1
     e0, e1 = (c0 - C0 + 1) >> 1, (c1 - C0 + 1) >> 1
-    o0, o1 = we + ((c0 - C0) >> 1), we + ((c1 - C0) >> 1)
+    o0, o1 = (c0 - C0) >> 1, (c1 - C0) >> 1
     for r in range(r0 + ((r0 + first) & 1), r1, 2):
-        if r + 1 < r1:
-            n, a, b = _y_row(hs, ss, r, R0, C0, W, e0, e1, o0, o1, crit, half_gain, tol)
-            if n > 0:
-                cr0, cr1, cc0, cc1 = min(cr0, r), max(cr1, r + 1), min(cc0, a), max(cc1, b)
-        if r - 1 >= r0:
-            n, a, b = _y_row(hs, ss, r - 1, R0, C0, W, e0, e1, o0, o1, crit, half_gain, tol)
-            if n > 0:
-                cr0, cr1, cc0, cc1 = min(cr0, r - 1), max(cr1, r), min(cc0, a), max(cc1, b)
+        for second in range(2):
+            rr = r - second
+            if rr < r0 or rr + 1 >= r1:
+                continue
+            a, b = (rr - R0) * W, (rr + 1 - R0) * W
+            for odd in range(2):
+                lo, hi = (o0 + we, o1 + we) if odd else (e0, e1)
+                n1, k0, k1 = _pairs_at(hs, ss, a + lo, b + lo, max(hi - lo, 0), crit, half_gain, tol)
+                if n1 > 0:
+                    base = (o0 if odd else e0) + k0
+                    cr0, cr1 = min(cr0, rr), max(cr1, rr + 1)
+                    cc0, cc1 = min(cc0, C0 + 2 * base + odd), max(cc1, C0 + 2 * (base + k1 - k0) + odd)
     return cr0, cr1, cc0, cc1
 
 
 @njit(cache=True, inline="always")
-def _x_row(hs, ss, r, R0, C0, W, c0, c1, odd, crit, half_gain, tol):
-    """X-edges (c, c + 1) of row r in the box with c odd (O[j], E[j + 1]) or even (E[j], O[j]): (toppled, cmin, cmax)."""
-    we = (W + 1) >> 1
-    if odd:
-        j0, j1 = (c0 - C0) >> 1, (c1 - C0 - 1) >> 1
-        ea, eb, off = we + j0, 1 + j0, 1
-    else:
-        j0, j1 = (c0 - C0 + 1) >> 1, (c1 - C0) >> 1
-        ea, eb, off = j0, we + j0, 0
-    m = max(j1 - j0, 0)
-    a = (r - R0) * W
-    n1, k0, k1 = _pairs(hs[a + ea : a + ea + m], hs[a + eb : a + eb + m], ss[a + ea : a + ea + m],
-                        ss[a + eb : a + eb + m], crit, half_gain, tol)
-    if n1 > 0:
-        return n1, C0 + 2 * (j0 + k0) + off, C0 + 2 * (j0 + k1) + off + 1
-    return 0, 1 << 30, -1
-
-
-@njit(cache=True, inline="always")
 def _x_block(hs, ss, r0, r1, c0, c1, first_odd, R0, C0, W, crit, half_gain, tol):
-    """Both x-edge classes of the box, the ``first_odd`` class first, row by row (rows are independent)."""
+    """Both x-edge classes of the box, the ``first_odd`` class first, row by row (rows are independent).
+
+    Edges (c, c + 1) pair E[j] with O[j] for even c and O[j] with E[j + 1] for odd c."""
     big = 1 << 30
     cr0, cr1, cc0, cc1 = big, -1, big, -1
+    we = (W + 1) >> 1
     for r in range(r0, r1):
-        for odd in (first_odd, not first_odd):
-            n, a, b = _x_row(hs, ss, r, R0, C0, W, c0, c1, odd, crit, half_gain, tol)
-            if n > 0:
-                cr0, cr1, cc0, cc1 = min(cr0, r), max(cr1, r), min(cc0, a), max(cc1, b)
+        a = (r - R0) * W
+        for t in range(2):
+            odd = first_odd if t == 0 else not first_odd
+            if odd:
+                j0, j1 = (c0 - C0) >> 1, (c1 - C0 - 1) >> 1
+                ea, eb, off = a + we + j0, a + 1 + j0, 1
+            else:
+                j0, j1 = (c0 - C0 + 1) >> 1, (c1 - C0) >> 1
+                ea, eb, off = a + j0, a + we + j0, 0
+            n1, k0, k1 = _pairs_at(hs, ss, ea, eb, max(j1 - j0, 0), crit, half_gain, tol)
+            if n1 > 0:
+                cr0, cr1 = min(cr0, r), max(cr1, r)
+                cc0, cc1 = min(cc0, C0 + 2 * (j0 + k0) + off), max(cc1, C0 + 2 * (j0 + k1) + off + 1)
     return cr0, cr1, cc0, cc1
 
 
@@ -913,22 +917,12 @@ def _region_sums(h, labels, r0, r1, c0, c1):
 
 
 @njit(cache=True)
-def _relax_stage_kernel(h, s, loos, labels, crit, half_gain, tol, box, max_sweeps, floor_m, label_box, loose_box,
-                        thresh):
-    """Relax from ``box``, mark cells in ``loose_box`` that moved more than ``thresh`` as loosened, and
-    return the relaxation result plus the volume change (height sums) of footprint and crop cells."""
-    sr0, sr1, sc0, sc1 = label_box
-    fp0, crop0 = _region_sums(h, labels, sr0, sr1, sc0, sc1)
-    lr0, lr1, lc0, lc1 = loose_box
-    before = h[lr0:lr1, lc0:lc1].copy()
-    out = _relax_kernel(h, s, crit, half_gain, tol, box[0], box[1], box[2], box[3], max_sweeps, floor_m,
-                        _REGION_MARGIN)
-    for i in range(lr1 - lr0):
-        for j in range(lc1 - lc0):
-            if abs(h[lr0 + i, lc0 + j] - before[i, j]) > thresh:
-                loos[lr0 + i, lc0 + j] = 1.0
-    fp1, crop1 = _region_sums(h, labels, sr0, sr1, sc0, sc1)
-    return out, fp1 - fp0, crop1 - crop0
+def _mark_loosened(h, before, r0, c0, loos, thresh):
+    """Set loosened = 1 where |h - before| > thresh; ``before`` is the box copy starting at (r0, c0)."""
+    for i in range(before.shape[0]):
+        for j in range(before.shape[1]):
+            if abs(h[r0 + i, c0 + j] - before[i, j]) > thresh:
+                loos[r0 + i, c0 + j] = 1.0
 
 
 # --------------------------------------------------------------------------------------
@@ -1043,15 +1037,19 @@ def _relax(world: World, cut: _Cut, fail: _Fail, cfg: MiniSlopeConfig) -> _Relax
     loose_box = (max(0, fr0 - mg), min(n, fr1 + mg), max(0, fc0 - mg), min(n, fc1 + mg))
     rc = cfg.relax
     crit = world.cell_size_m * math.tan(math.radians(world.material.repose_deg))
+    h = world.height_m
     # the volume change of the labelled regions is the net edge-flux ledger (antisymmetric fluxes telescope)
-    out, d_fp, d_crop = _relax_stage_kernel(
-        world.height_m, world.support_m, world.loosened, cut.labels, crit, 0.5 * rc.flux_gain, rc.tol_m,
-        (r0, r1, c0, c1), rc.max_sweeps, world.floor_m, cut.label_box, loose_box, cfg.material.loosen_threshold_m,
-    )  # fmt: skip
+    fp0, crop0 = _region_sums(h, cut.labels, *cut.label_box)
+    lr0, lr1, lc0, lc1 = loose_box
+    before = h[lr0:lr1, lc0:lc1].copy()
+    out = _relax_kernel(h, world.support_m, crit, 0.5 * rc.flux_gain, rc.tol_m, r0, r1, c0, c1, rc.max_sweeps,
+                        world.floor_m, _REGION_MARGIN)
+    _mark_loosened(h, before, lr0, lc0, world.loosened, cfg.material.loosen_threshold_m)
+    fp1, crop1 = _region_sums(h, cut.labels, *cut.label_box)
     sweeps, updates, converged, left, ur0, ur1, uc0, uc1 = out
     a = world.cell_size_m**2
     stats = RelaxStats(sweeps, updates, converged, left * a, (ur0, ur1, uc0, uc1))
-    return _Relax(stats, d_fp * a, d_crop * a)
+    return _Relax(stats, (fp1 - fp0) * a, (crop1 - crop0) * a)
 
 
 def _measure(

@@ -214,8 +214,9 @@ def sample_geometry(cfg: MiniSlopeConfig, rng: np.random.Generator, kind: str | 
     half_len = {"heap": rng.uniform(0.0, 1.5), "ridge": rng.uniform(2.0, 4.0), "ramp": rng.uniform(1.5, 3.0),
                 "face": rng.uniform(0.0, 2.0)}[kind]
     # keep the toe 2 m inside the world: shrink the height if the footprint would not fit
+    # (a ramp climbs at half the flank slope, so it runs twice as far)
     reach = 0.5 * size - w.pile_offset_m - 2.0 - half_len
-    height = min(height, reach * math.tan(math.radians(slope)))
+    height = min(height, reach * math.tan(math.radians(slope)) / (2.0 if kind == "ramp" else 1.0))
     face_h = rng.uniform(*w.face_height_m) if kind == "face" else 0.0
     face_off = rng.uniform(-0.3, 0.6) * half_len if kind == "face" else 0.0
     run = height / math.tan(math.radians(slope))

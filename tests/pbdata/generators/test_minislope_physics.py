@@ -270,7 +270,7 @@ def test_perf_measure_smoke():
     """perf.measure runs at a tiny size and reports positive rates and a closed volume budget."""
     from pbdata.generators.minislope import perf
 
-    out = perf.measure(worlds=1, scoops_per_world=3, bulk_repeats=1, processes=1)
+    out = perf.measure(seconds=0.05, processes=1, worlds=1, scoops_per_world=3)
     for key in ("relax_cell_updates_per_s", "memcpy_ceiling_cell_updates_per_s", "numpy_reference_cell_updates_per_s",
                 "scoops_per_s", "scoops_per_s_with_copy"):
         assert out[key] > 0
