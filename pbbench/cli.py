@@ -1,7 +1,4 @@
-"""`pbbench` command line: perf (throughput against limits measured in the same run).
-
-`pbbench run TABLE` joins when the protocols exist (see the open issues).
-"""
+"""`pbbench` command line: run (paper tables and figures), perf (throughput vs limits)."""
 
 from __future__ import annotations
 
@@ -9,17 +6,48 @@ import argparse
 import json
 import sys
 
-PERF_TARGETS = ("minislope",)
+PERF_TARGETS = ("minislope", "train")
+SCALES = ("smoke", "paper", "large")
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pbbench", description="PileBelief benchmark harness.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    run = sub.add_parser("run", help="reproduce a paper table or figure (table1..table9, fig-*, all)")
+    run.add_argument("name", help="table or figure name; `pbbench run --list` prints them")
+    run.add_argument("--scale", choices=SCALES, default="smoke", help="smoke (minutes on a CPU) | paper | large")
+    run.add_argument("--seeds", type=_positive, default=None, help="training seeds (default: 3 at paper scale, 1 at smoke)")
+    run.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    run.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
     perf = sub.add_parser("perf", help="measure throughput; ratios are to ceilings measured in the same run")
     perf.add_argument("target", choices=PERF_TARGETS, help="what to measure")
     perf.add_argument("--seconds", type=float, default=3.0, help="time budget per measurement [s]")
     perf.add_argument("--json", action="store_true", help="print the measurements as JSON")
     return p
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _run(args: argparse.Namespace) -> int:
+    from pbbench import tables
+
+    if args.name not in tables.NAMES:
+        print(f"pbbench: error: unknown table {args.name!r}; valid: {', '.join(tables.NAMES)}", file=sys.stderr)
+        return 2
+    import sys as _sys
+
+    command = "pbbench " + " ".join(_sys.argv[1:]) if _sys.argv and _sys.argv[0].endswith("pbbench") else \
+        f"pbbench run {args.name} --scale {args.scale}"
+    for path in tables.run(args.name, scale=args.scale, seeds=args.seeds, device=args.device,
+                           progress=not args.no_progress, command=command):
+        print(path)
+    return 0
 
 
 def _perf(args: argparse.Namespace) -> int:
@@ -42,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "perf":
             return _perf(args)
+        if args.command == "run":
+            return _run(args)
     except PbdataError as e:
         print(f"pbbench: error: {e}", file=sys.stderr)
         return 1

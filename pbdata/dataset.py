@@ -17,6 +17,7 @@ Batch keys and shapes::
     hist_outcome, hist_outcome_measured                    (B, K, 4)
     target_delta_m, target_valid                           (B, A, L)  post - pre
     target_outcome, target_outcome_measured                (B, 4)
+    candidate_action (B, 7, 8), candidate_outcome (B, 7, 4)   [decision panels only; labels]
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ class TransitionView:
         self.window, self.k = window, k
         self.history = splits.history(self.index, self.records, window, k)  # (T, K)
         self.has_controller = "controller" in store.fields
+        self.has_candidates = "candidate_action" in store.fields
 
     def __len__(self) -> int:
         return len(self.records)
@@ -110,6 +112,9 @@ class TransitionView:
             "target_outcome": outcome[t],
             "target_outcome_measured": measured[t],
         }
+        if self.has_candidates:
+            out["candidate_action"] = self.store.read("candidate_action", targets)
+            out["candidate_outcome"] = self.store.read("candidate_outcome", targets)
         if self.has_controller:
             out["controller"] = cols["controller"][t].astype(np.float32)
             out["hist_controller"] = np.where(hmask[..., None], cols["controller"][h], 0).astype(np.float32)

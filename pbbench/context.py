@@ -1,0 +1,123 @@
+"""What one `pbbench run` shares: scale, seeds, device, datasets, trained models, a result cache.
+
+Datasets are generated on first use under ``runs/data/<scale>/`` (resumable) and identified by
+their content hash; checkpoints live under ``runs/<scale>/ckpt/<key>/<model>/seed<s>/model.pt``
+where the key hashes the dataset, the training records and the training config, so a re-run
+reuses finished training and evaluation and only missing work is done.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pbbench.leaderboard import RUNS
+from pbdata.store import Store
+
+SMOKE_EPOCH_SCALE = 0.06  # smoke runs: every training stage keeps >= 1 epoch
+
+
+def key_of(*parts: Any) -> str:
+    """Short content key of JSON-able parts."""
+    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+@dataclasses.dataclass
+class RunContext:
+    """Shared state of one benchmark invocation."""
+
+    scale: str = "smoke"
+    """smoke | paper | large (data sizes and training budgets)."""
+    seeds: Sequence[int] = (0,)
+    """Training seeds; every table reports mean and 95 % interval over them."""
+    device: str = "cpu"
+    """Torch device for training and evaluation."""
+    data_seed: int = 0
+    """Seed of the generated MiniSlope panels."""
+    root: Path = RUNS
+    """Where datasets, checkpoints and cached results go."""
+    progress: bool = True
+    """Show progress bars."""
+    epoch_scale: float | None = None
+    """Override of the training epoch scale (default: 1 at paper scale, 0.06 at smoke)."""
+
+    def __post_init__(self) -> None:
+        self.root = Path(self.root)
+        self._stores: dict[str, Store] = {}
+
+    # ----------------------------------------------------------------- data
+    def store(self, panel: str) -> Store:
+        """The MiniSlope panel store at this scale, generated (or resumed) on first use."""
+        if panel not in self._stores:
+            from pbdata import generate
+            from pbdata.errors import StoreError
+            from pbdata.generators.minislope import panels
+
+            path = self.root / "data" / self.scale / f"{panel}-seed{self.data_seed}.zarr"
+            plan = panels.plan(panel, self.scale, self.data_seed)
+            try:
+                store = Store.open(path)
+                complete = store.units_done == plan.unit_count and store.config == json.loads(json.dumps(plan.config))
+            except StoreError:
+                store, complete = None, False
+            if not complete:
+                store = generate.run(plan, path, mode="resume" if path.exists() else "create", progress=self.progress)
+            self._stores[panel] = store
+        return self._stores[panel]
+
+    def records(self, panel: str, split: str, targets_only: bool = True) -> np.ndarray:
+        """Record numbers of ``split``; for matched panels only the group targets."""
+        idx = self.store(panel).index()
+        keep = idx["split"] == split
+        if targets_only and (idx["matched_group"] >= 0).any():
+            keep &= idx["matched_group"] >= 0
+        return idx.index[keep].to_numpy()
+
+    # ------------------------------------------------------------ training
+    def train_config(self, seed: int, **overrides):
+        from pbbench.train import TrainConfig
+
+        scale = self.epoch_scale if self.epoch_scale is not None else (1.0 if self.scale != "smoke" else SMOKE_EPOCH_SCALE)
+        return TrainConfig(seed=seed, device=self.device, epoch_scale=scale, **overrides)
+
+    def trained(self, panel: str, split: str, seed: int, window: str = "all", k: int = 3,
+                models: Sequence[str] = ("local", "pilebelief", "convgru", "transformer"), **overrides) -> dict:
+        """Models trained on ``panel``/``split`` with ``seed``; loaded from checkpoints when cached."""
+        from pbbench.data import to_torch  # noqa: F401  (torch import kept lazy for pbdata users)
+        from pbbench.train import TensorData, load_checkpoint, train_models
+        from pbdata.dataset import TransitionView
+
+        cfg = self.train_config(seed, models=tuple(models), **overrides)
+        store = self.store(panel)
+        recs = self.records(panel, split)
+        key = key_of(store.content_hash, recs.tolist(), window, k, cfg.to_dict())
+        base = self.root / self.scale / "ckpt" / key
+        paths = {m: base / m / f"seed{seed}" / "model.pt" for m in models}
+        if all(p.exists() for p in paths.values()):
+            return {m: load_checkpoint(p, self.device)[0] for m, p in paths.items()}
+        view = TransitionView(store, recs, window=window, k=k)
+        return train_models(cfg, TensorData.from_view(view, self.device), out_dir=base)
+
+    def view(self, panel: str, split: str, window: str = "all", k: int = 3):
+        from pbdata.dataset import TransitionView
+
+        return TransitionView(self.store(panel), self.records(panel, split), window=window, k=k)
+
+    # -------------------------------------------------------------- caching
+    def cached(self, name: str, parts: Sequence[Any], compute: Callable[[], dict]) -> dict:
+        """JSON result of ``compute`` stored under a key of ``parts``; reused when present."""
+        path = self.root / self.scale / "results" / f"{name}-{key_of(*parts)}.json"
+        if path.exists():
+            return json.loads(path.read_text())
+        result = compute()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".partial")
+        tmp.write_text(json.dumps(result, default=float))
+        tmp.replace(path)
+        return result

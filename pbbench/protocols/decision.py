@@ -1,0 +1,36 @@
+"""Offline decision: regret, Top-1, pairwise over 7 candidates (paper App. E).
+
+A head per world model is trained on the training states, calibrated on the calibration
+states and evaluated on the validation states; candidates of a state read one pre-action belief.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from pbbench.data import to_torch
+from pbbench.decision import DecisionConfig, calibrate, evaluate_head, features_from_batch, train_decision_head
+from pbdata.dataset import TransitionView
+
+
+def _features(model, view: TransitionView, device: str, intervene=None):
+    b = to_torch(view.batch(np.arange(len(view))), device)
+    if intervene is not None:
+        b = intervene(dict(b))
+    with torch.no_grad():
+        feats = features_from_batch(model, b, b["candidate_action"].float())
+    return feats, b["candidate_outcome"].float()
+
+
+def regret(model, train: TransitionView, calibration: TransitionView, val: TransitionView, seed: int,
+           device: str = "cpu", epochs: int | None = None, intervene=None) -> dict[str, float]:
+    """Train, calibrate and evaluate one decision head for ``model``; ``intervene`` corrupts the
+    validation evidence only (the head and world model stay fixed)."""
+    cfg = DecisionConfig(seed=seed, **({} if epochs is None else {"epochs": epochs}))
+    f_tr, o_tr = _features(model, train, device)
+    head, _ = train_decision_head(f_tr, o_tr, cfg)
+    f_cal, o_cal = _features(model, calibration, device)
+    head = calibrate(head, f_cal, o_cal)
+    f_val, o_val = _features(model, val, device, intervene)
+    return evaluate_head(head, f_val, o_val)

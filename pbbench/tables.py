@@ -1,0 +1,82 @@
+"""`pbbench run NAME`: each paper table or figure as data -> models -> protocol -> leaderboard.
+
+Entry points only wire parts together; the protocols live in ``pbbench.protocols``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from pbbench import leaderboard as lb
+from pbbench.context import RunContext
+from pbbench.protocols import decision, onestep, rollout
+
+MODEL_LABELS = {"local": "Local", "convgru": "ConvGRU", "transformer": "History Transformer",
+                "pilebelief": "PileBelief"}
+PAPER_TABLE1 = {  # J1, J1:5, regret (paper Table 1)
+    "local": (0.5404, 0.9408, 0.2757),
+    "convgru": (0.4698, 0.8891, 0.1432),
+    "transformer": (0.4575, 0.8710, 0.1346),
+    "pilebelief": (0.4202, 0.8393, 0.0950),
+}
+MODELS = tuple(PAPER_TABLE1)
+
+
+def table1(ctx: RunContext) -> tuple[list[lb.Row], dict]:
+    """Matched-history comparison: J1 on the tiles panel, J1:5 on the rollout panel, regret on
+    the decision panel, models trained on the tiles training split (App. C.2)."""
+    values = {m: {"J1": [], "J1:5": [], "regret": [], "top1": [], "pairwise": []} for m in MODELS}
+    val = ctx.view("tiles", "val", window="recent")
+    dec = {s: ctx.view("decision", s, window="recent") for s in ("train", "calibration", "val")}
+    for seed in ctx.seeds:
+        models = ctx.trained("tiles", "train", seed, window="recent")
+        for name in MODELS:
+            m = models[name]
+
+            def compute(m=m, seed=seed):
+                one = onestep.evaluate(m, val, ctx.device)
+                roll = rollout.joint_rollout(m, ctx.store("rollout"), device=ctx.device)
+                dsc = decision.regret(m, dec["train"], dec["calibration"], dec["val"], seed, ctx.device,
+                                      epochs=None if ctx.scale != "smoke" else 3)
+                return {"J1": one["J"], "J1:5": roll["J_1:h"][-1], **dsc}
+
+            r = ctx.cached("table1", [name, seed, ctx.store("tiles").content_hash, ctx.store("rollout").content_hash,
+                                      ctx.store("decision").content_hash, ctx.scale], compute)
+            for k in values[name]:
+                values[name][k].append(r[k])
+    rows = []
+    for name in MODELS:
+        paper = PAPER_TABLE1[name]
+        label = MODEL_LABELS[name]
+        rows += [lb.Row(label, "J1", values[name]["J1"], paper[0]),
+                 lb.Row(label, "J1:5", values[name]["J1:5"], paper[1]),
+                 lb.Row(label, "regret", values[name]["regret"], paper[2]),
+                 lb.Row(label, "top1", values[name]["top1"]),
+                 lb.Row(label, "pairwise", values[name]["pairwise"])]
+    datasets = {p: ctx.store(p).content_hash for p in ("tiles", "rollout", "decision")}
+    return rows, {"datasets": datasets, "title": "Matched-history model comparison (paper Table 1)"}
+
+
+TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {"table1": table1}
+NAMES = tuple(TABLES) + ("all",)
+
+
+def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str = "cpu", progress: bool = True,
+        command: str | None = None, root: Path | None = None) -> list[Path]:
+    """Run one table (or ``all``) and write its leaderboard; return the written paths."""
+    names: Sequence[str] = tuple(TABLES) if name == "all" else (name,)
+    n_seeds = seeds if seeds is not None else (3 if scale == "paper" else 1)
+    kw = {"root": root} if root is not None else {}
+    ctx = RunContext(scale=scale, seeds=tuple(range(n_seeds)), device=device, progress=progress, **kw)
+    paths = []
+    for n in names:
+        t0 = time.time()
+        rows, meta = TABLES[n](ctx)
+        prov = lb.provenance(command or f"pbbench run {n} --scale {scale} --seeds {n_seeds} --device {device}",
+                             meta["datasets"], {"train": ctx.train_config(0).to_dict(), "scale": scale},
+                             ctx.seeds, device, time.time() - t0, scale, title=meta["title"])
+        out_dir = None if root is None else Path(root) / scale
+        paths.append(lb.write(n, rows, prov, scale, out_dir))
+    return paths

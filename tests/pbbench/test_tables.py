@@ -1,0 +1,33 @@
+"""`pbbench run` end to end at smoke scale; unknown names; smoke never writes leaderboards/."""
+
+import csv
+import subprocess
+import sys
+
+from pbbench import leaderboard as lb
+from pbbench import tables
+
+
+def test_table1_smoke_end_to_end(tmp_path):
+    """table1 generates its panels, trains four models, evaluates J1, J1:5 and regret, writes md+csv
+    with provenance under the run root (not leaderboards/), and a re-run reuses the cached results."""
+    before = {p.name for p in lb.LEADERBOARDS.glob("*")} if lb.LEADERBOARDS.exists() else set()
+    (md,) = tables.run("table1", scale="smoke", progress=False, root=tmp_path)
+    assert md.parent == tmp_path / "smoke"
+    rows = list(csv.DictReader(open(md.with_suffix(".csv"))))
+    got = {(r["group"], r["metric"]) for r in rows}
+    assert {(m, k) for m in ("Local", "ConvGRU", "History Transformer", "PileBelief") for k in ("J1", "J1:5", "regret")} <= got
+    assert all(float(r["ours"]) == float(r["ours"]) for r in rows if r["metric"] in ("J1", "J1:5"))  # not NaN
+    text = md.read_text()
+    for key in lb.PROVENANCE_KEYS:
+        assert f'"{key}"' in text
+    assert ({p.name for p in lb.LEADERBOARDS.glob("*")} if lb.LEADERBOARDS.exists() else set()) == before
+    cached = list((tmp_path / "smoke" / "results").glob("table1-*.json"))
+    assert len(cached) == 4  # one per model and seed
+
+
+def test_unknown_table_lists_valid_names():
+    """An unknown name is a one-line error listing the valid ones, exit 2."""
+    r = subprocess.run([sys.executable, "-m", "pbbench.cli", "run", "table99"], capture_output=True, text=True)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [f"pbbench: error: unknown table 'table99'; valid: {', '.join(tables.NAMES)}"]
