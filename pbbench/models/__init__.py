@@ -1,0 +1,64 @@
+"""World models by name: "local", "pilebelief", "convgru", "transformer".
+
+All four share the verbs of ``pbbench.models.base.WorldModel`` (``init_belief``, ``write``,
+``predict``, ``imagine``, ``predict_batch``) and one local prior class. The baselines live
+in ``baselines/`` and are imported lazily, so ``pbbench.models`` never imports them at
+module load (``baselines`` imports this package's shared parts).
+
+    model = build_model("pilebelief", prior=trained_prior, config={"topk_tiles": 12})
+"""
+
+from __future__ import annotations
+
+import copy
+import importlib
+from collections.abc import Mapping
+from typing import Any
+
+from pbbench.models.base import Belief, Event, Obs, Prediction, WorldModel, events_from_batch, obs_from_batch
+from pbbench.models.local import LocalConfig, LocalPrior
+
+MODELS: dict[str, str] = {
+    "local": "pbbench.models.local:LocalModel",
+    "pilebelief": "pbbench.models.pilebelief:PileBelief",
+    "convgru": "baselines.convgru:ConvGRUModel",
+    "transformer": "baselines.transformer:HistoryTransformer",
+}
+"""Model name -> "module:class"."""
+
+HISTORY_MODELS = ("pilebelief", "convgru", "transformer")
+
+__all__ = [
+    "MODELS", "HISTORY_MODELS", "Belief", "Event", "Obs", "Prediction", "WorldModel", "LocalPrior",
+    "build_model", "model_class", "parameter_counts", "events_from_batch", "obs_from_batch",
+]  # fmt: skip
+
+
+def model_class(name: str) -> type[WorldModel]:
+    """The class registered under ``name``."""
+    if name not in MODELS:
+        raise ValueError(f"unknown model {name!r}; known: {sorted(MODELS)}")
+    module, cls = MODELS[name].split(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def build_model(name: str, prior: LocalPrior | None = None, config: Mapping[str, Any] | None = None,
+                copy_prior: bool = True) -> WorldModel:
+    """A model by name around ``prior`` (a fresh LocalPrior if None; deep-copied unless told).
+
+    ``config`` is a dict of the model's config fields (unknown keys are errors); for
+    "local" it configures the prior when no prior is given.
+    """
+    cls = model_class(name)
+    cfg = cls.config_class.from_dict(config)
+    if prior is None:
+        prior = LocalPrior(cfg if isinstance(cfg, LocalConfig) else None)
+    elif copy_prior:
+        prior = copy.deepcopy(prior)
+    return cls(prior, cfg)
+
+
+def parameter_counts(names: tuple[str, ...] = tuple(MODELS)) -> dict[str, dict[str, int]]:
+    """{name: {'prior', 'history', 'total'}} parameter counts of the default configurations."""
+    prior = LocalPrior()
+    return {n: build_model(n, prior).parameter_counts() for n in names}

@@ -1,0 +1,135 @@
+"""Observation-conditioned local prior (paper Sec. 4.1, App. A.1) and the Local world model.
+
+``LocalPrior`` maps the current crop and planned action to terrain change and outcomes:
+
+    x = crop_channels(height, valid, action)            (B, 5, A, L)
+    f = SiLU(CNN_5-24-24-24(x) + MLP_6-24-24(a))         (B, A, L, 24)  action broadcast
+    dH = 0.08 m * Conv3x3_24-1(f)                        (B, A, L)
+    r_norm = MLP(pool(f))                                (B, 4)         pooled head
+    r = outcome_mean + outcome_scale * r_norm            (B, 4)
+
+``pool`` concatenates the crop mean and the sweep-weighted mean of ``f`` (B, 48). Outcome
+normalisation (buffers ``outcome_mean``, ``outcome_scale``) defaults to the joint-score
+scales c and is set from training-split statistics by ``pbbench.train``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from pbbench.features import (
+    ACTION_FEATURE_COUNT,
+    CHANNEL_COUNT,
+    DELTA_SCALE_M,
+    JOINT_SCALES,
+    action_features,
+    crop_channels,
+)
+from pbbench.models.base import Belief, ModelConfig, Obs, WorldModel, channels_last
+
+
+@dataclasses.dataclass(frozen=True)
+class LocalConfig(ModelConfig):
+    """Local prior dimensions (App. A.1)."""
+
+    width: int = 24
+    """Channels of each CNN layer and of the action embedding (5 -> 24 -> 24 -> 24)."""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.width <= 512:
+            raise ValueError(f"width must be in [1, 512], got {self.width}")
+
+
+class LocalOutput(NamedTuple):
+    """Local prior outputs for one batch."""
+
+    delta_m: torch.Tensor
+    """(B, A, L) predicted terrain change [m]."""
+    outcome_norm: torch.Tensor
+    """(B, 4) predicted outcomes in normalised units."""
+    features: torch.Tensor
+    """(B, A, L, 24) fused crop-action features, channels last (read by the correction branches)."""
+    pooled: torch.Tensor
+    """(B, 48) crop-mean and sweep-weighted-mean of ``features``."""
+    sweep: torch.Tensor
+    """(B, A, L, 1) sweep weight channel."""
+
+
+def pool_features(features: torch.Tensor, sweep: torch.Tensor) -> torch.Tensor:
+    """(B, 2C) crop mean and sweep-weighted mean of features (B, A, L, C), sweep (B, A, L, 1)."""
+    B, A_, L_, C = features.shape
+    flat = features.reshape(B, A_ * L_, C)
+    w = torch.cat([torch.full_like(sweep, 1.0 / (A_ * L_)), sweep / sweep.sum((1, 2), keepdim=True).clamp_min(1e-6)], -1)
+    return torch.bmm(w.reshape(B, A_ * L_, 2).transpose(1, 2), flat).reshape(B, 2 * C)  # [mean | weighted]
+
+
+def conv_nhwc(conv: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """Apply a 2-D convolution to a channels-last map (B, H, W, C) -> (B, H', W', C').
+
+    The permuted view is a channels-last NCHW tensor, so no copy is made; 1x1 layers are
+    written as ``nn.Linear`` on the last axis instead (much faster on CPU).
+    """
+    return conv(x.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+
+
+class LocalPrior(nn.Module):
+    """Current-observation prior: ``forward(obs, action) -> LocalOutput``."""
+
+    def __init__(self, config: LocalConfig | None = None):
+        super().__init__()
+        self.config = config or LocalConfig()
+        c = self.config.width
+        self.cnn = channels_last(nn.Sequential(
+            nn.Conv2d(CHANNEL_COUNT, c, 3, padding=1), nn.SiLU(),
+            nn.Conv2d(c, c, 3, padding=1), nn.SiLU(),
+            nn.Conv2d(c, c, 3, padding=1),
+        ))  # fmt: skip
+        self.action_mlp = nn.Sequential(nn.Linear(ACTION_FEATURE_COUNT, c), nn.SiLU(), nn.Linear(c, c))
+        self.delta_head = channels_last(nn.Conv2d(c, 1, 3, padding=1))
+        self.outcome_head = nn.Sequential(nn.Linear(2 * c, c), nn.SiLU(), nn.Linear(c, 4))
+        self.register_buffer("outcome_mean", torch.zeros(4))
+        self.register_buffer("outcome_scale", torch.tensor(JOINT_SCALES))
+
+    @property
+    def feature_channels(self) -> int:
+        return self.config.width
+
+    def set_outcome_normalisation(self, mean: torch.Tensor, scale: torch.Tensor) -> None:
+        """Set outcome mean (4,) and scale (4,) in physical units (training-split stats)."""
+        self.outcome_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
+        self.outcome_scale.copy_(torch.as_tensor(scale, dtype=torch.float32).clamp_min(1e-6))
+
+    def normalise(self, outcome: torch.Tensor) -> torch.Tensor:
+        """Physical outcomes (..., 4) -> normalised units."""
+        return (outcome - self.outcome_mean) / self.outcome_scale
+
+    def denormalise(self, outcome_norm: torch.Tensor) -> torch.Tensor:
+        """Normalised outcomes (..., 4) -> physical units [m3, kN, m3, m3]."""
+        return self.outcome_mean + self.outcome_scale * outcome_norm
+
+    def forward(self, obs: Obs, action: torch.Tensor) -> LocalOutput:
+        x = crop_channels(obs.height_m, obs.valid, action).permute(0, 2, 3, 1).contiguous()  # (B, A, L, 5)
+        emb = self.action_mlp(action_features(action))  # (B, 24)
+        f = nn.functional.silu(conv_nhwc(self.cnn, x) + emb[:, None, None])  # (B, A, L, 24)
+        delta = DELTA_SCALE_M * conv_nhwc(self.delta_head, f)[..., 0]  # (B, A, L)
+        sweep = x[..., 2:3]  # (B, A, L, 1)
+        pooled = pool_features(f, sweep)  # (B, 48)
+        return LocalOutput(delta, self.outcome_head(pooled), f, pooled, sweep)
+
+
+class LocalModel(WorldModel):
+    """Local: the prior alone; its belief carries only the world height (for rollouts)."""
+
+    name = "local"
+    config_class = LocalConfig
+
+    def __init__(self, prior: LocalPrior | None = None, config: LocalConfig | None = None):
+        prior = prior or LocalPrior(config)
+        super().__init__(prior, prior.config)  # Local's config is its prior's
+
+    def has_history(self, belief: Belief) -> torch.Tensor:
+        return torch.zeros_like(belief.event_count, dtype=torch.bool)

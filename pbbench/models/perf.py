@@ -1,0 +1,122 @@
+"""Training throughput of the four world models (``pbbench perf train``).
+
+``measure_train_speed`` times the real update functions of ``pbbench.train`` on random
+batches with TransitionView's shapes: stage one (local prior, batch 64), stage two (frozen,
+cached prior; PileBelief's cached parameter-free reads; dense/sparse alternating) and stage
+three (rollout exposure), and converts the rates into the wall time of the paper's schedule
+on the ablation panel (1280 training transitions): 35 local epochs, then 50 + 18 epochs per
+history model.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from pbbench.models import HISTORY_MODELS, MODELS
+from pbbench.models.synthetic import random_batch
+
+PAPER_TRAIN_RECORDS = 1280
+"""Training transitions of the information-ablation panel (App. B)."""
+PAPER_LIMIT_S = 900.0
+"""Target wall time of a paper-scale training of all four models on a 2-core CPU [s]."""
+
+
+def _rate(step: Callable[[], None], samples: int, seconds: float, device: str) -> tuple[float, float]:
+    """Samples per wall second and per CPU second of this process for ``step`` (2 warm-up
+    calls, then at least 3 timed calls). On a busy shared machine the CPU-time rate is the
+    one an idle machine would give a single-threaded run."""
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    for _ in range(2):
+        step()
+    sync()
+    n, t0, c0 = 0, time.perf_counter(), time.process_time()
+    while n < 3 or time.perf_counter() - t0 < seconds:
+        step()
+        n += 1
+    sync()
+    return samples * n / (time.perf_counter() - t0), samples * n / max(time.process_time() - c0, 1e-9)
+
+
+def _history_rates(model, data, cfg, seconds: float, device: str) -> tuple[np.ndarray, np.ndarray]:
+    """(wall, cpu) samples/s of stage-two and stage-three updates of a history model on ``data``."""
+    from pbbench.train import Cache, adamw, residual_step, rollout_step
+
+    model.freeze_prior()
+    model.train()
+    cache = Cache(model, data)
+    idx = torch.arange(len(data), device=device)
+    batch = data.rows(idx)
+    opt = adamw(model.residual_parameters(), cfg.residual_lr, cfg)
+    count = [0]
+
+    def stage_two() -> None:
+        mode = ("dense", "sparse")[count[0] % 2]  # alternating reads, as in training
+        count[0] += 1
+        model.set_read_mode(mode)
+        residual_step(model, batch, opt, cfg, cache.local_rows(idx), cache.read_rows(idx, mode))
+
+    def stage_three() -> None:
+        model.set_read_mode("sparse")
+        rollout_step(model, batch, opt, cfg, cache.local_rows(idx), cache.local_rows(idx, last=True))
+
+    return (np.array(_rate(stage_two, len(data), seconds, device)),
+            np.array(_rate(stage_three, len(data), seconds, device)))
+
+
+def measure_train_speed(models: Sequence[str] = tuple(MODELS), seconds: float = 2.0,
+                        devices: Sequence[str] | None = None, batch_size: int = 32,
+                        num_threads: int = 1, train_records: int = PAPER_TRAIN_RECORDS) -> dict[str, float | str]:
+    """Training samples/s per model and stage, and the implied paper-scale training time.
+
+    models: names to time; seconds: time budget per measurement; devices: default "cpu"
+    plus "cuda" when available; batch_size: records per stage-two/three update (eight
+    matched groups of four); num_threads: CPU threads (0 keeps torch's default).
+
+    Keys: ``<device>/<model>/<stage>_samples_per_s`` (wall clock) and ``..._per_cpu_s``
+    (process CPU time) with stage ``local`` | ``residual`` | ``rollout``;
+    ``<device>/paper_train_estimate_s`` and ``..._cpu_s`` (35 local epochs + 50 + 18 epochs
+    per history model over ``train_records``) beside ``paper_train_limit_s`` (900 s).
+    """
+    from pbbench.train import (
+        TensorData,
+        TrainConfig,
+        adamw,
+        local_step,
+        seeded_model,
+    )
+
+    devices = list(devices) if devices is not None else ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    threads = torch.get_num_threads()
+    if num_threads:
+        torch.set_num_threads(num_threads)
+    out: dict[str, float | str] = {"threads": float(torch.get_num_threads()), "batch_size": float(batch_size)}
+    cfg = TrainConfig()
+    try:
+        for device in devices:
+            cfg_d = TrainConfig(device=device)
+            local = seeded_model("local", cfg_d).train()
+            big = {k: v.to(device) for k, v in random_batch(cfg.batch_size, seed=0).items()}
+            opt = adamw(local.prior.parameters(), cfg.local_lr, cfg)
+            wall, cpu = _rate(functools.partial(local_step, local, big, opt, cfg), cfg.batch_size, seconds, device)
+            out[f"{device}/local/local_samples_per_s"] = wall
+            out[f"{device}/local/local_samples_per_cpu_s"] = cpu
+            total = cfg.local_epochs * train_records / np.array([wall, cpu])
+            data = TensorData({k: v.to(device) for k, v in random_batch(batch_size, seed=1).items()})
+            for name in (m for m in models if m in HISTORY_MODELS):
+                model = seeded_model(name, cfg_d, local.prior)
+                r2, r3 = _history_rates(model, data, cfg, seconds, device)
+                for stage, r in (("residual", r2), ("rollout", r3)):
+                    out[f"{device}/{name}/{stage}_samples_per_s"] = float(r[0])
+                    out[f"{device}/{name}/{stage}_samples_per_cpu_s"] = float(r[1])
+                total = total + train_records * (cfg.residual_epochs / r2 + cfg.rollout_epochs / r3)
+            out[f"{device}/paper_train_estimate_s"] = float(total[0])
+            out[f"{device}/paper_train_estimate_cpu_s"] = float(total[1])
+        out["paper_train_limit_s"] = PAPER_LIMIT_S
+    finally:
+        torch.set_num_threads(threads)
+    return out

@@ -1,0 +1,191 @@
+"""PileBelief: world-addressed deformation and response memory (paper Sec. 4, App. A.2-A.4).
+
+Memory (per batch row; W = 120 world cells, T = 30 tiles per side, E = 3 raw events)::
+
+    deformation_m   (B, E, W, W)  registered dH of the E most recent events, oldest first
+    support         (B, E, W, W)  bool, cells each event supported (validity-masked writes)
+    tile_abs_sum_m, tile_count (B, E, T, T)  per-tile sums of |dH| and supported cells (rho)
+    responses       (B, 3, 4)     FIFO of the latest completed [V, F, q, R], oldest first
+    responses_measured (B, 3, 4)  bool
+    state           (B, S, T, T)  recursive variant only: masked spatial ConvGRU state
+
+The read-correct-write loop::
+
+    write(belief, event):                                  # after an executed action
+        dH_w, sup = register(event.dH, event.valid, event.transform)    # nearest cell, averaged
+        G, S = push(G, dH_w), push(S, sup);  Q = push(Q, event.outcome)
+        [recursive] h = where(tile supported, ConvGRU(tile features(dH_w, Q), h), h)
+
+    predict(obs, action, belief):
+        y_L = prior(obs, action)                                         # frozen
+        keep = TopK_12(rho) (sparse) or every tile (dense)   # rho from per-tile |dH| sums
+        E = bilinear read of G at the crop, kept tiles only / 0.08       # (B, 3, A, L)
+        z_S = CNN_3-24-24([E, resample(h)]);  z_R = MLP_12-24-24(Q / c)
+        y = y_L + g_S d_S(z_S, crop) + g_R d_R(z_R, crop)                # base.ResidualHeads
+
+``recursive=True`` adds the ConvGRU state on the 1 m tile grid: every write is one
+recurrent update (``recurrent_updates`` counts them), so a 12-step sequence costs 12
+updates where full replay of each prefix costs 0 + 1 + ... + 11 = 66.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+import torch
+from torch import nn
+
+from pbbench.features import DELTA_SCALE_M, response_features
+from pbbench.models import world
+from pbbench.models.base import (
+    Belief,
+    ConvGRUCell,
+    Event,
+    HistoryModel,
+    ModelConfig,
+    Obs,
+    ResidualConfig,
+    channels_last,
+    fifo_push,
+)
+from pbbench.models.local import LocalOutput, LocalPrior, conv_nhwc
+
+
+@dataclasses.dataclass(frozen=True)
+class PileBeliefConfig(ModelConfig):
+    """PileBelief memory and reader (App. A.2-A.3)."""
+
+    raw_events: int = 3
+    """Chronological deformation channels kept in the world map (3; 1 in the recursive control)."""
+    response_events: int = 3
+    """Length of the response FIFO; its flattened 3 x 4 features feed the 12 -> 24 -> 24 MLP."""
+    topk_tiles: int = 12
+    """Tiles kept by the sparse reader, ranked by mean |dH| over supported cells (K = 12)."""
+    width: int = 24
+    """Width of the spatial CNN (3 -> 24 -> 24) and the response MLP (12 -> 24 -> 24)."""
+    recursive: bool = False
+    """Add the masked spatial ConvGRU state that compresses older events (App. A.2)."""
+    state_channels: int = 8
+    """Channels S of the recursive ConvGRU state on the 1 m tile grid."""
+    residual: ResidualConfig = dataclasses.field(default_factory=ResidualConfig)
+    """Gates and residual bounds of the two correction branches."""
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in (("raw_events", 1, 64), ("response_events", 1, 64), ("topk_tiles", 1, world.T**2),
+                             ("width", 1, 512), ("state_channels", 1, 256)):
+            v = getattr(self, name)
+            if not lo <= v <= hi:
+                raise ValueError(f"{name} must be in [{lo}, {hi}], got {v}")
+
+
+TILE_FEATURES = 7  # mean dH / 0.08, mean |dH| / 0.08, support fraction, 4 response features
+
+
+class PileBelief(HistoryModel):
+    """PileBelief world model; see the module docstring for the algorithm."""
+
+    name = "pilebelief"
+    config_class = PileBeliefConfig
+
+    def __init__(self, prior: LocalPrior | None = None, config: PileBeliefConfig | None = None):
+        config = config or PileBeliefConfig()
+        prior = prior or LocalPrior()
+        c = config.width
+        super().__init__(prior, config, config.residual, c, c)
+        spatial_in = config.raw_events + (config.state_channels if config.recursive else 0)
+        self.spatial_cnn = channels_last(
+            nn.Sequential(nn.Conv2d(spatial_in, c, 3, padding=1), nn.SiLU(), nn.Conv2d(c, c, 3, padding=1), nn.SiLU())
+        )
+        self.response_mlp = nn.Sequential(nn.Linear(4 * config.response_events, c), nn.SiLU(), nn.Linear(c, c), nn.SiLU())
+        self.cell = ConvGRUCell(TILE_FEATURES, config.state_channels) if config.recursive else None
+        self.recurrent_updates = 0  # ConvGRU updates run (recursive variant), for the replay-cost check
+
+    # ---- memory
+    def _init_memory(self, batch_size: int, device: torch.device) -> dict[str, torch.Tensor]:
+        cfg = self.config
+        B, E, R, Wc, T = batch_size, cfg.raw_events, cfg.response_events, world.W, world.T
+        mem = {
+            "deformation_m": torch.zeros(B, E, Wc, Wc, device=device),
+            "support": torch.zeros(B, E, Wc, Wc, dtype=torch.bool, device=device),
+            "tile_abs_sum_m": torch.zeros(B, E, T, T, device=device),
+            "tile_count": torch.zeros(B, E, T, T, device=device),
+            "responses": torch.zeros(B, R, 4, device=device),
+            "responses_measured": torch.zeros(B, R, 4, dtype=torch.bool, device=device),
+        }
+        if cfg.recursive:
+            mem["state"] = torch.zeros(B, cfg.state_channels, T, T, device=device)
+        return mem
+
+    def _write_memory(self, memory: Mapping[str, torch.Tensor], event: Event,
+                      event_count: torch.Tensor) -> dict[str, torch.Tensor]:
+        p = event.present
+        dH, sup = world.register(event.deformation_m[:, None], event.valid, event.transform)  # (B, 1, W, W)
+        # per-tile sums kept beside the map so the TopK reader never scans the whole world
+        count = world.tile_pool(sup.to(dH.dtype))  # (B, 1, T, T)
+        abs_sum = world.tile_pool(dH.abs())
+        mem = {
+            "deformation_m": fifo_push(memory["deformation_m"], dH, p),
+            "support": fifo_push(memory["support"], sup, p),
+            "tile_abs_sum_m": fifo_push(memory["tile_abs_sum_m"], abs_sum, p),
+            "tile_count": fifo_push(memory["tile_count"], count, p),
+            "responses": fifo_push(memory["responses"], event.outcome[:, None], p),
+            "responses_measured": fifo_push(memory["responses_measured"], event.outcome_measured[:, None], p),
+        }
+        if self.cell is not None:
+            x, tile_sup = self._tile_features(dH, count, event)
+            h = memory["state"]
+            update = tile_sup & p[:, None, None, None]  # (B, 1, T, T): updates restricted to supported tiles
+            mem["state"] = torch.where(update, self.cell(x, h), h)
+            self.recurrent_updates += 1
+        return mem
+
+    @staticmethod
+    def _tile_features(dH: torch.Tensor, count: torch.Tensor, event: Event) -> tuple[torch.Tensor, torch.Tensor]:
+        """Event evidence on the tile grid: (B, 7, T, T) features and (B, 1, T, T) support."""
+        mean = world.tile_pool(dH) / count.clamp_min(1) / DELTA_SCALE_M
+        mean_abs = world.tile_pool(dH.abs()) / count.clamp_min(1) / DELTA_SCALE_M
+        frac = count / world.TILE_CELLS**2
+        tile_sup = count > 0
+        resp = response_features(event.outcome, event.outcome_measured)[:, :, None, None] * tile_sup  # (B, 4, T, T)
+        return torch.cat([mean, mean_abs, frac, resp], 1), tile_sup
+
+    # ---- read
+    def read_tiles(self, belief: Belief) -> torch.Tensor | None:
+        """(B, T*T) bool tiles the sparse reader keeps (TopK by rho); None for dense reads."""
+        if self.read_mode == "dense":
+            return None
+        score = world.tile_scores(belief.memory["tile_abs_sum_m"], belief.memory["tile_count"])
+        return world.topk_tiles(score, self.config.topk_tiles)
+
+    def evidence(self, belief: Belief, transform: torch.Tensor) -> torch.Tensor:
+        """E_t(a): (B, raw_events, A, L) selected deformation [m] resampled to the action frame."""
+        return world.read_cells(belief.memory["deformation_m"], transform, self.read_tiles(belief))
+
+    @property
+    def has_static_reads(self) -> bool:
+        return self.cell is None
+
+    def static_reads(self, obs: Obs, belief: Belief) -> dict[str, torch.Tensor] | None:
+        """Evidence E / 0.08 m (B, E, A, L), response features (B, 12) and has_history (B,);
+        None for the recursive variant (its state is learned)."""
+        if self.cell is not None:
+            return None
+        q = response_features(belief.memory["responses"], belief.memory["responses_measured"])  # (B, 3, 4)
+        return {"evidence": self.evidence(belief, obs.transform) / DELTA_SCALE_M, "responses": q.flatten(1),
+                "has_history": self.has_history(belief)}
+
+    def _encode_reads(self, reads: Mapping[str, torch.Tensor], obs: Obs, action: torch.Tensor,
+                      local: LocalOutput) -> tuple[torch.Tensor, torch.Tensor]:
+        x = reads["evidence"]  # (B, E [+ S], A, L)
+        z_map = conv_nhwc(self.spatial_cnn, x.permute(0, 2, 3, 1).contiguous())  # (B, A, L, 24)
+        return z_map, self.response_mlp(reads["responses"])  # (B, A, L, 24), (B, 24)
+
+    def _evidence(self, obs: Obs, action: torch.Tensor, belief: Belief,
+                  local: LocalOutput) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.cell is None:
+            return self._encode_reads(self.static_reads(obs, belief), obs, action, local)
+        q = response_features(belief.memory["responses"], belief.memory["responses_measured"])
+        x = torch.cat([self.evidence(belief, obs.transform) / DELTA_SCALE_M,
+                       world.resample(belief.memory["state"], obs.transform)], 1)
+        return self._encode_reads({"evidence": x, "responses": q.flatten(1)}, obs, action, local)

@@ -1,0 +1,168 @@
+"""PileBelief memory: registered writes, sparse reads, gates and the recursive state (App. A.2-A.3)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from worldmodel_helpers import HISTORY, make_models, single_thread
+
+from pbbench.models import build_model, world
+from pbbench.models.base import Event, Obs, events_from_batch
+from pbbench.models.synthetic import random_batch
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    with single_thread():
+        yield
+
+
+@pytest.fixture(scope="module")
+def models():
+    return make_models()
+
+
+@pytest.fixture
+def batch():
+    return random_batch(4, k=3, seed=0)
+
+
+def _event(deformation, valid=None, transform=(15.0, 15.0, 0.0), outcome=(1.0, 50.0, 0.1, 0.1)):
+    B = deformation.shape[0]
+    valid = torch.ones(B, 33, 25, dtype=torch.bool) if valid is None else valid
+    tf = torch.tensor([transform] * B)
+    action = torch.tensor([[math.sin(tf[0, 2]), math.cos(tf[0, 2]), 2.0, 0.4, 1.0, 30.0, tf[0, 0], tf[0, 1]]] * B)
+    return Event(torch.zeros(B, 33, 25), valid, deformation, action, tf, torch.tensor([outcome] * B),
+                 torch.ones(B, 4, dtype=torch.bool), torch.ones(B, dtype=torch.bool))
+
+
+def test_register_averages_same_event_collisions_and_masks_invalid():
+    """Samples landing in one cell are averaged; invalid samples and samples outside the world are dropped."""
+    vals = torch.arange(33 * 25, dtype=torch.float32).reshape(1, 1, 33, 25)
+    valid = torch.ones(1, 33, 25, dtype=torch.bool)
+    valid[0, :, :5] = False
+    mean, sup = world.register(vals, valid, torch.tensor([[15.0, 15.0, 0.3]]))
+    flat, inside = world.world_cells(torch.tensor([[15.0, 15.0, 0.3]]))
+    v, f = vals.flatten()[valid.flatten()], flat[0][valid.flatten()]
+    for cell in f.unique()[:50]:
+        assert torch.isclose(mean.flatten()[cell], v[f == cell].mean())
+    assert int(sup.sum()) == len(f.unique())
+    # a crop hanging over the world edge writes only inside
+    mean2, sup2 = world.register(vals, torch.ones(1, 33, 25, dtype=torch.bool), torch.tensor([[0.5, 0.5, 0.0]]))
+    assert 0 < int(sup2.sum()) < int(sup.sum())
+
+
+def test_read_cells_matches_grid_sample_and_round_trips():
+    """The stencil read equals bilinear grid_sample; a written smooth field reads back close to itself."""
+    tf = torch.tensor([[10.0, 12.0, 0.4], [0.5, 29.7, 2.0], [15.0, 15.0, -1.0]])
+    maps = torch.randn(3, 2, world.W, world.W)
+    torch.testing.assert_close(world.read_cells(maps, tf), world.resample(maps, tf), atol=1e-4, rtol=1e-4)
+    xy = world.crop_world_xy_m(tf[:1])
+    field = (0.1 * xy[..., 0] - 0.05 * xy[..., 1])[:, None]  # (1, 1, A, L) smooth plane
+    mean, sup = world.register(field, torch.ones(1, 33, 25, dtype=torch.bool), tf[:1])
+    back = world.read_cells(mean * sup, tf[:1])[0, 0]
+    interior = back[2:-2, 2:-2]
+    assert (interior - field[0, 0, 2:-2, 2:-2]).abs().max() < 0.05
+
+
+def test_topk_keeps_twelve_tiles_with_largest_mean_deformation():
+    """Sparse reads keep the 12 active tiles of largest mean |dH|; dense reads keep all."""
+    model = build_model("pilebelief")
+    d = torch.zeros(1, 33, 25)
+    d[0, :, :] = torch.linspace(0.0, -0.5, 33)[:, None]  # deeper cut further along the track
+    belief = model.write(model.init_belief(1), _event(d))
+    score = world.tile_scores(belief.memory["tile_abs_sum_m"], belief.memory["tile_count"])
+    keep = world.topk_tiles(score, 12)
+    active = torch.isfinite(score)
+    assert int(keep.sum()) == 12 and int(active.sum()) > 12
+    assert score[keep].min() >= score[active & ~keep].max()
+    model.set_read_mode("dense")
+    dense = model.evidence(belief, torch.tensor([[15.0, 15.0, 0.0]]))
+    model.set_read_mode("sparse")
+    sparse = model.evidence(belief, torch.tensor([[15.0, 15.0, 0.0]]))
+    assert (sparse != 0).sum() < (dense != 0).sum()
+    assert torch.all(sparse.abs() <= dense.abs() + 1e-6)
+    # the kept tiles lie far along the track, where the cut is deepest
+    kept = keep.reshape(world.T, world.T).nonzero().float()
+    assert kept[:, 1].mean() > 15.0 / world.GRID.tile_m  # x of kept tiles beyond the entry at 15 m
+
+
+def test_fifo_keeps_three_chronological_events_and_responses():
+    """A fourth write drops the oldest event; channels stay oldest-to-newest."""
+    model = build_model("pilebelief")
+    belief = model.init_belief(1)
+    for i in range(4):
+        belief = model.write(belief, _event(torch.full((1, 33, 25), -0.1 * (i + 1)), outcome=(float(i), 0, 0, 0)))
+    assert belief.memory["responses"][0, :, 0].tolist() == [1.0, 2.0, 3.0]
+    per_channel = [float(belief.memory["deformation_m"][0, c].min()) for c in range(3)]
+    assert per_channel == sorted(per_channel, reverse=True)  # -0.2, -0.3, -0.4
+
+
+def test_gates_start_closed_and_residuals_are_bounded():
+    """Gates are 0.35 sigmoid(-2.5) at init; terrain corrections stay within 0.35 (0.07 + 0.05) m."""
+    model = build_model("pilebelief").eval()
+    with torch.no_grad():
+        for layer in (model.residual.delta, model.residual.outcome):
+            layer.weight.mul_(50)  # blow up the residual pre-activations
+            layer.bias.mul_(50)
+    heads = build_model("pilebelief").residual
+    assert torch.all(heads.delta.weight[[1, 3]] == 0) and torch.all(heads.delta.bias[[1, 3]] == -2.5)
+    assert abs(0.35 / (1 + math.exp(2.5)) - 0.0265) < 1e-3
+    b = random_batch(4)
+    with torch.no_grad():
+        local = model.local(Obs(b["height_m"], b["valid"], b["transform"]), b["action"])
+        pred = model.predict_normalised(Obs(b["height_m"], b["valid"], b["transform"]), b["action"],
+                                        model.belief_from_batch(b), local)
+    assert (pred[0] - local.delta_m).abs().max() <= 0.35 * (0.07 + 0.05) + 1e-6
+    assert (pred[1] - local.outcome_norm).abs().max() <= 2 * 0.35 + 1e-6
+
+
+def test_recursive_state_equals_full_replay():
+    """Carrying the recursive state matches replaying every prefix on 96 transitions;
+    a 12-step sequence costs 12 recurrent updates instead of 66."""
+    model = build_model("pilebelief", config={"recursive": True, "raw_events": 1}).eval()
+    b = random_batch(8, k=12, seed=3)  # 8 sequences x 12 steps = 96 transitions
+    events = events_from_batch(b)
+    with torch.no_grad():
+        model.recurrent_updates = 0
+        belief, carried = model.init_belief(8, track_height=False), []
+        for ev in events:
+            carried.append(model.predict(Obs(ev.height_m, ev.valid, ev.transform), ev.action, belief))
+            belief = model.write(belief, ev)
+        recursive_updates = model.recurrent_updates
+        model.recurrent_updates = 0
+        replayed = []
+        for t, ev in enumerate(events):
+            prefix = model.init_belief(8, track_height=False)
+            for past in events[:t]:
+                prefix = model.write(prefix, past)
+            replayed.append(model.predict(Obs(ev.height_m, ev.valid, ev.transform), ev.action, prefix))
+        replay_updates = model.recurrent_updates
+    assert sum(p.delta_m.shape[0] for p in carried) == 96
+    for a, b_ in zip(carried, replayed):
+        assert torch.equal(a.delta_m, b_.delta_m) and torch.equal(a.outcome, b_.outcome)
+    assert (recursive_updates, replay_updates) == (12, 66)
+    assert not torch.equal(carried[5].outcome, carried[6].outcome)
+
+
+def test_recursive_state_updates_only_supported_tiles():
+    """ConvGRU updates are restricted to tiles the event supported."""
+    model = build_model("pilebelief", config={"recursive": True})
+    belief = model.write(model.init_belief(1), _event(torch.full((1, 33, 25), -0.2)))
+    state = belief.memory["state"]
+    support = belief.memory["tile_count"][:, -1:] > 0
+    assert torch.all(state.abs().sum(1, keepdim=True)[~support] == 0)
+    assert state.abs().sum() > 0
+
+
+def test_history_models_share_verbs_on_a_batch_without_height_tracking():
+    """predict_batch works for every history model with a belief that skips world height."""
+    b = random_batch(3)
+    for name in HISTORY:
+        model = build_model(name)
+        belief = model.belief_from_batch(b)
+        assert belief.world_height_m is None
+        pred = model.predict_batch(b)
+        assert pred.delta_m.shape == (3, 33, 25) and pred.outcome.shape == (3, 4)
