@@ -59,7 +59,59 @@ def table1(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     return rows, {"datasets": datasets, "title": "Matched-history model comparison (paper Table 1)"}
 
 
-TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {"table1": table1}
+PAPER_TABLE2 = {  # H mm, V m3, F kN, q m3, R m3, J (paper Table 2)
+    "Local / empty": (46.54, 1.0875, 55.33, 0.0735, 0.2858, 0.5404),
+    "Response": (49.44, 0.9297, 33.55, 0.0804, 0.2332, 0.5068),
+    "Sparse spatial": (45.92, 0.9327, 28.41, 0.0689, 0.2096, 0.4699),
+    "Response + dense": (42.02, 0.8901, 23.61, 0.0390, 0.1770, 0.4203),
+    "PileBelief": (42.11, 0.8887, 23.31, 0.0392, 0.1762, 0.4202),
+    "Shifted spatial": (48.81, 0.9203, 32.81, 0.0673, 0.2263, 0.4962),
+    "Misaligned action": (48.14, 0.8897, 24.16, 0.0395, 0.1771, 0.4594),
+    "Wrong response": (42.33, 1.3478, 55.66, 0.0630, 0.3109, 0.5400),
+}
+TABLE2_METRICS = ("height_mm", "V_m3", "F_kn", "q_m3", "R_m3", "J")
+
+
+def table2(ctx: RunContext) -> tuple[list[lb.Row], dict]:
+    """Fixed-network memory interventions on PileBelief trained on the tiles panel; also the
+    mean number of historical tiles the sparse and dense reads touch."""
+    from pbbench.protocols import interventions as iv
+
+    arms = {
+        "Local / empty": ("sparse", iv.empty), "Response": ("sparse", iv.response_only),
+        "Sparse spatial": ("sparse", iv.spatial_only), "Response + dense": ("dense", None),
+        "PileBelief": ("sparse", None), "Shifted spatial": ("sparse", iv.shifted_spatial),
+        "Misaligned action": ("sparse", iv.misaligned_action), "Wrong response": ("sparse", iv.wrong_response),
+    }
+    val = ctx.view("tiles", "val", window="recent")
+    values = {a: {m: [] for m in TABLE2_METRICS} for a in arms}
+    tiles = {"sparse": [], "dense": []}
+    for seed in ctx.seeds:
+        model = ctx.trained("tiles", "train", seed, window="recent")["pilebelief"]
+
+        def compute(model=model):
+            out = {}
+            for arm, (mode, fn) in arms.items():
+                model.read_mode = mode
+                out[arm] = onestep.evaluate(model, val, ctx.device, intervene=fn)
+            model.read_mode = "sparse"
+            out["tiles"] = onestep.tiles_touched(model, val, ctx.device)
+            return out
+
+        r = ctx.cached("table2", [seed, ctx.store("tiles").content_hash, ctx.scale], compute)
+        for arm in arms:
+            for m in TABLE2_METRICS:
+                values[arm][m].append(r[arm][m])
+        for k in tiles:
+            tiles[k].append(r["tiles"][k])
+    rows = [lb.Row(arm, m, values[arm][m], PAPER_TABLE2[arm][j]) for arm in arms for j, m in enumerate(TABLE2_METRICS)]
+    rows += [lb.Row("PileBelief", "tiles_read_sparse", tiles["sparse"], 12.0),
+             lb.Row("Response + dense", "tiles_read_dense", tiles["dense"], 36.2)]
+    return rows, {"datasets": {"tiles": ctx.store("tiles").content_hash},
+                  "title": "Fixed-network memory interventions (paper Table 2)"}
+
+
+TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {"table1": table1, "table2": table2}
 NAMES = tuple(TABLES) + ("all",)
 
 

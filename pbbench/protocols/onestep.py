@@ -50,3 +50,19 @@ def scores(p: Mapping[str, np.ndarray]) -> dict[str, float]:
 def evaluate(model, view: TransitionView, device: str = "cpu", intervene=None) -> dict[str, float]:
     """Scores of ``model`` on ``view`` (optionally under an evidence intervention)."""
     return scores(predictions(model, view, device, intervene=intervene))
+
+
+@torch.no_grad()
+def tiles_touched(model, view: TransitionView, device: str = "cpu", batch_size: int = 128) -> dict[str, float]:
+    """Mean historical tiles per target that the sparse read keeps and the dense read covers
+    (active tiles: at least one supported cell in a stored event)."""
+    sparse = dense = n = 0.0
+    for b in view.batches(batch_size):
+        batch = to_torch(b, device)
+        belief = model.belief_from_batch(batch)
+        active = belief.memory["tile_count"].sum(1).flatten(1) > 0  # (B, T*T)
+        kept = model.read_tiles(belief)
+        sparse += float(kept.sum()) if kept is not None else float(active.sum())
+        dense += float(active.sum())
+        n += active.shape[0]
+    return {"sparse": sparse / n, "dense": dense / n}

@@ -4,16 +4,23 @@ import csv
 import subprocess
 import sys
 
+import pytest
+
 from pbbench import leaderboard as lb
 from pbbench import tables
 
 
-def test_table1_smoke_end_to_end(tmp_path):
+@pytest.fixture(scope="module")
+def tmp_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("bench")
+
+
+def test_table1_smoke_end_to_end(tmp_root):
     """table1 generates its panels, trains four models, evaluates J1, J1:5 and regret, writes md+csv
     with provenance under the run root (not leaderboards/), and a re-run reuses the cached results."""
     before = {p.name for p in lb.LEADERBOARDS.glob("*")} if lb.LEADERBOARDS.exists() else set()
-    (md,) = tables.run("table1", scale="smoke", progress=False, root=tmp_path)
-    assert md.parent == tmp_path / "smoke"
+    (md,) = tables.run("table1", scale="smoke", progress=False, root=tmp_root)
+    assert md.parent == tmp_root / "smoke"
     rows = list(csv.DictReader(open(md.with_suffix(".csv"))))
     got = {(r["group"], r["metric"]) for r in rows}
     assert {(m, k) for m in ("Local", "ConvGRU", "History Transformer", "PileBelief") for k in ("J1", "J1:5", "regret")} <= got
@@ -22,7 +29,7 @@ def test_table1_smoke_end_to_end(tmp_path):
     for key in lb.PROVENANCE_KEYS:
         assert f'"{key}"' in text
     assert ({p.name for p in lb.LEADERBOARDS.glob("*")} if lb.LEADERBOARDS.exists() else set()) == before
-    cached = list((tmp_path / "smoke" / "results").glob("table1-*.json"))
+    cached = list((tmp_root / "smoke" / "results").glob("table1-*.json"))
     assert len(cached) == 4  # one per model and seed
 
 
@@ -31,3 +38,15 @@ def test_unknown_table_lists_valid_names():
     r = subprocess.run([sys.executable, "-m", "pbbench.cli", "run", "table99"], capture_output=True, text=True)
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == [f"pbbench: error: unknown table 'table99'; valid: {', '.join(tables.NAMES)}"]
+
+
+def test_table2_smoke_interventions_and_tile_counts(tmp_root):
+    """table2 reports every intervention row with all six outputs, and the tiles the reads touch."""
+    (md,) = tables.run("table2", scale="smoke", progress=False, root=tmp_root)
+    rows = {(r["group"], r["metric"]): r for r in csv.DictReader(open(md.with_suffix(".csv")))}
+    for arm in tables.PAPER_TABLE2:
+        for m in tables.TABLE2_METRICS:
+            assert (arm, m) in rows
+    sparse = float(rows[("PileBelief", "tiles_read_sparse")]["ours"])
+    dense = float(rows[("Response + dense", "tiles_read_dense")]["ours"])
+    assert 0 < sparse <= 12 and sparse <= dense
