@@ -19,7 +19,8 @@ def test_joint_error_real_by_hand():
 
 def test_height_and_outcome_mae_use_masks():
     """Invalid cells and unmeasured channels do not count."""
-    pred = np.zeros((2, 33, 25)); target = np.ones((2, 33, 25)); valid = np.zeros((2, 33, 25), bool)
+    pred, target = np.zeros((2, 33, 25)), np.ones((2, 33, 25))
+    valid = np.zeros((2, 33, 25), bool)
     valid[0, :2] = True
     target[1] = 100.0
     assert metrics.height_mae_m(pred, target, valid) == 1.0
