@@ -9,6 +9,10 @@
   cell's height and support in and its height out, so the ceiling is the rate at which
   ``np.copyto`` copies those same two (N, N) float64 arrays, in cells/s; and the kernel's
   fraction of it;
+- the same kernel batched: ``relax_batch`` over ``batch`` independent bulk fields (B, N, N),
+  the worlds spread over numba's threads (both cores), aggregate cell-updates/s;
+- the fraction of the bulk workload's box cells whose edges the kernel actually evaluated
+  (rows known to move nothing are skipped; results are unchanged by the skip);
 - the plain-numpy reference relaxation on the same bulk workload;
 - scoops/s: sequential episodes (each scoop mutates its world), candidate evaluation
   (``World.copy()`` + scoop from one pre-action state), and sequential episodes in several
@@ -32,6 +36,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numba
 import numpy as np
 
 from pbdata.generators.minislope import physics as P
@@ -64,6 +69,16 @@ def _relax_bulk_once(cfg: MiniSlopeConfig, h0: np.ndarray, s: np.ndarray) -> tup
     t = time.perf_counter()
     st = P.relax(h, s, 35.0, cfg.world.cell_size_m, None, rc.flux_gain, rc.tol_m, rc.max_sweeps, cfg.world.floor_m)
     return st.cell_updates, time.perf_counter() - t
+
+
+def _relax_batch_once(cfg: MiniSlopeConfig, h0: np.ndarray, s: np.ndarray) -> tuple[int, float]:
+    """``relax_batch`` on (B, N, N) copies of bulk fields (numba threads over the batch): (cell updates, seconds)."""
+    rc = cfg.relax
+    h = h0.copy()
+    t = time.perf_counter()
+    st = P.relax_batch(h, s, 35.0, cfg.world.cell_size_m, None, rc.flux_gain, rc.tol_m, rc.max_sweeps,
+                       cfg.world.floor_m)
+    return sum(x.cell_updates for x in st), time.perf_counter() - t
 
 
 def _memcpy_once(dst: tuple[np.ndarray, np.ndarray], src: tuple[np.ndarray, np.ndarray]) -> tuple[int, float]:
@@ -188,6 +203,7 @@ def measure(
     worlds: int = 8,
     scoops_per_world: int = 40,
     seed: int = 0,
+    batch: int = 8,
 ) -> dict[str, Any]:
     """Measure MiniSlope throughput on this machine; a flat dict of rates per second (module docstring).
 
@@ -199,6 +215,12 @@ def measure(
     sweeps, worst = _check_episodes(cfg, episodes, seed)  # also warms caches and compiled code
     h0, s = _bulk_field(cfg, seed)
     bulk = _repeat(seconds, lambda: _relax_bulk_once(cfg, h0, s), min_runs=3)
+    st_bulk = P.relax(h0.copy(), s, 35.0, cfg.world.cell_size_m, None, cfg.relax.flux_gain, cfg.relax.tol_m,
+                      cfg.relax.max_sweeps, cfg.world.floor_m)
+    fields = [_bulk_field(cfg, seed + 1 + b) for b in range(batch)]
+    hb, sb = np.stack([f[0] for f in fields]), np.stack([f[1] for f in fields])
+    _relax_batch_once(cfg, hb[:1], sb[:1])  # compile / warm the threads
+    batched = _repeat(seconds, lambda: _relax_batch_once(cfg, hb, sb), min_runs=3)
     n = cfg.world.cell_count
     src, dst = tuple(np.random.default_rng(0).random((2, n, n))), (np.empty((n, n)), np.empty((n, n)))
     ceiling = max(_repeat(min(seconds, 1.0), lambda: _memcpy_once(dst, src), min_runs=5))
@@ -215,6 +237,11 @@ def measure(
         "relax_cell_updates_per_s": best,
         "relax_cell_updates_per_s_median": float(np.median(bulk)),
         "relax_in_scoop_cell_updates_per_s": max(stage),
+        "relax_batched_cell_updates_per_s": max(batched),
+        "relax_batch_size": batch,
+        "relax_batch_threads": numba.get_num_threads(),
+        "relax_batched_fraction_of_memcpy_ceiling": max(batched) / ceiling,
+        "relax_bulk_cells_evaluated_fraction": st_bulk.cells_evaluated / max(st_bulk.cell_updates, 1),
         "memcpy_ceiling_cell_updates_per_s": ceiling,
         "relax_fraction_of_memcpy_ceiling": best / ceiling,
         "numpy_reference_cell_updates_per_s": numpy_rate,

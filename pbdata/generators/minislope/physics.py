@@ -56,7 +56,7 @@ import math
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from pbdata.generators.minislope.config import MiniSlopeConfig
 
@@ -134,6 +134,9 @@ class RelaxStats:
     """Volume that flowed out across the world boundary [m3]."""
     changed_box: tuple[int, int, int, int]
     """(r0, r1, c0, c1) half-open bounding box of all cells that changed; empty if r1 <= r0."""
+    cells_evaluated: int = -1
+    """Cells whose edges the compiled kernel actually evaluated, summed over sweeps (<= ``cell_updates``:
+    edge rows known to move nothing are skipped); -1 where not tracked (numpy reference) [-]."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -204,76 +207,83 @@ class ScoopResult:
 
 
 @njit(cache=True, inline="always")
-def _topple(a, b, sa, sb, crit, half_gain, tol):
-    """One antisymmetric edge update between heights a, b over supports sa, sb: (new a, new b, flux).
+def _edges(xa, xb, sa_, sb_, fb, crit, half_gain, tol):
+    """Topple the disjoint edges (xa[k], xb[k]) in place (contiguous views); fb[k] = flux; count toppled.
 
     The higher cell gives ``half_gain`` x (excess drop), at most its movable material, if the
     excess exceeds ``tol``; the clamps keep both cells on or above their supports (they bind
-    only by round-off, when the whole movable layer leaves)."""
-    d = a - b
-    ex = abs(d) - crit
-    pos = d > 0.0
-    mov = (a - sa) if pos else (b - sb)
-    f = min(half_gain * ex, mov)
-    f = f if ex > tol else 0.0
-    f = max(f, 0.0)
-    fs = f if pos else -f
-    return max(a - fs, sa), max(b + fs, sb), f
-
-
-@njit(cache=True, inline="always")
-def _pairs(xa, xb, sa, sb, crit, half_gain, tol):
-    """Topple the disjoint edges (xa[k], xb[k]) in place (contiguous, vectorizable): (count, kmin, kmax)."""
+    only by round-off, when the whole movable layer leaves). Written so LLVM vectorizes it:
+    views (non-negative indices), no float reduction (an int count instead)."""
     cnt = 0
-    kmin = 1 << 30
-    kmax = -1
     for k in range(xa.shape[0]):
-        na, nb, f = _topple(xa[k], xb[k], sa[k], sb[k], crit, half_gain, tol)
-        xa[k] = na
-        xb[k] = nb
-        m = f > 0.0
-        cnt += m
-        kmin = min(kmin, k if m else 1 << 30)
-        kmax = max(kmax, k if m else -1)
-    return cnt, kmin, kmax
-
-
-_VECTOR_MIN = 16  # pairs per row segment from which slicing into vectorizable views pays off
-
-
-@njit(cache=True, inline="always")
-def _pairs_at(hs, ss, ia, ib, m, crit, half_gain, tol):
-    """Topple the edges (hs[ia + k], hs[ib + k]), k < m, of the flat split arrays: (count, kmin, kmax).
-
-    Long segments run through contiguous views (vectorized); short ones index directly, which
-    avoids the cost of making views. Both give identical results (the edges are disjoint)."""
-    if m >= _VECTOR_MIN:
-        return _pairs(hs[ia : ia + m], hs[ib : ib + m], ss[ia : ia + m], ss[ib : ib + m], crit, half_gain, tol)
-    cnt = 0
-    kmin = 1 << 30
-    kmax = -1
-    for k in range(m):
-        na, nb, f = _topple(hs[ia + k], hs[ib + k], ss[ia + k], ss[ib + k], crit, half_gain, tol)
-        hs[ia + k] = na
-        hs[ib + k] = nb
-        if f > 0.0:
-            cnt += 1
-            kmin = min(kmin, k)
-            kmax = max(kmax, k)
-    return cnt, kmin, kmax
+        a = xa[k]
+        b = xb[k]
+        sa = sa_[k]
+        sb = sb_[k]
+        d = a - b
+        ex = abs(d) - crit
+        pos = d > 0.0
+        mov = (a - sa) if pos else (b - sb)
+        f = min(half_gain * ex, mov)
+        f = f if ex > tol else 0.0
+        f = max(f, 0.0)
+        fs = f if pos else -f
+        xa[k] = max(a - fs, sa)
+        xb[k] = max(b + fs, sb)
+        fb[k] = f
+        cnt += f > 0.0
+    return cnt
 
 
 @njit(cache=True, inline="always")
-def _y_block(hs, ss, r0, r1, c0, c1, first, R0, C0, W, crit, half_gain, tol):
-    """Both y-edge classes of the box, rows of parity ``first`` first: changed (r0, r1, c0, c1).
+def _edge_run(hs, ss, ia, ib, m, fb, col, dx, box, crit, half_gain, tol):
+    """Topple the edges (hs[ia + k], hs[ib + k]), k < m, of the flat split arrays; widen ``box``.
+
+    Edge k joins the cells of columns col + 2k and col + 2k + dx. If any toppled, only the
+    columns outside the sweep's running column range box[2:4] are scanned (from the ends),
+    so tracking the changed box costs one store per edge. Returns the count toppled."""
+    if m <= 0:
+        return 0
+    cnt = _edges(hs[ia : ia + m], hs[ib : ib + m], ss[ia : ia + m], ss[ib : ib + m], fb[:m], crit, half_gain, tol)
+    if cnt > 0:
+        for k in range(m):
+            if col + 2 * k >= box[2]:
+                break
+            if fb[k] > 0.0:
+                box[2] = col + 2 * k
+                break
+        for k in range(m - 1, -1, -1):
+            if col + 2 * k + dx <= box[3]:
+                break
+            if fb[k] > 0.0:
+                box[3] = col + 2 * k + dx
+                break
+    return cnt
+
+
+# per region row bookkeeping of the skip rule (``_relax_kernel``): columns of ``rs``
+_STAMP, _EVX, _XC0, _XC1, _EVY, _YC0, _YC1 = 0, 1, 2, 3, 4, 5, 6
+
+
+@njit(cache=True)
+def _row_state(rows):
+    """(rows, 7) int64: stamp 0 (last topple touching the row), evaluation clocks -1 (never evaluated)."""
+    rs = np.zeros((rows, 7), np.int64)
+    rs[:, _EVX] = -1
+    rs[:, _EVY] = -1
+    return rs
+
+
+@njit(cache=True, inline="always")
+def _y_block(hs, ss, fb, box, rs, ck, r0, r1, c0, c1, first, R0, C0, W, crit, half_gain, tol):
+    """Both y-edge classes of the box, rows of parity ``first`` first; widens the changed ``box``.
 
     Each region row is [E | O]: E[j] is column C0 + 2j, O[j] is column C0 + 2j + 1; a y-edge
     row pairs E with E and O with O of rows r and r + 1. Fused in one pass over the rows: at
     each row r of parity ``first`` the first-class edge row (r, r + 1) is toppled, then the
     second-class edge row (r - 1, r), whose cells the first class has then finished with;
-    this equals running the two classes one after the other."""
-    big = 1 << 30
-    cr0, cr1, cc0, cc1 = big, -1, big, -1
+    this equals running the two classes one after the other. An edge row is skipped when it
+    is known to move nothing (``_relax_kernel``: skip rule)."""
     we = (W + 1) >> 1
     e0, e1 = (c0 - C0 + 1) >> 1, (c1 - C0 + 1) >> 1
     o0, o1 = (c0 - C0) >> 1, (c1 - C0) >> 1
@@ -282,40 +292,51 @@ def _y_block(hs, ss, r0, r1, c0, c1, first, R0, C0, W, crit, half_gain, tol):
             rr = r - second
             if rr < r0 or rr + 1 >= r1:
                 continue
+            i = rr - R0
+            ev = rs[i, _EVY]
+            if rs[i, _STAMP] < ev and rs[i + 1, _STAMP] < ev and c0 >= rs[i, _YC0] and c1 <= rs[i, _YC1]:
+                continue
+            ck[0] += 1
+            rs[i, _EVY], rs[i, _YC0], rs[i, _YC1] = ck[0], c0, c1
+            ck[1] += c1 - c0
             a, b = (rr - R0) * W, (rr + 1 - R0) * W
-            for odd in range(2):
-                lo, hi = (o0 + we, o1 + we) if odd else (e0, e1)
-                n1, k0, k1 = _pairs_at(hs, ss, a + lo, b + lo, max(hi - lo, 0), crit, half_gain, tol)
-                if n1 > 0:
-                    base = (o0 if odd else e0) + k0
-                    cr0, cr1 = min(cr0, rr), max(cr1, rr + 1)
-                    cc0, cc1 = min(cc0, C0 + 2 * base + odd), max(cc1, C0 + 2 * (base + k1 - k0) + odd)
-    return cr0, cr1, cc0, cc1
+            n1 = _edge_run(hs, ss, a + e0, b + e0, e1 - e0, fb, C0 + 2 * e0, 0, box, crit, half_gain, tol)
+            n1 += _edge_run(hs, ss, a + we + o0, b + we + o0, o1 - o0, fb, C0 + 2 * o0 + 1, 0, box, crit, half_gain,
+                            tol)
+            if n1 > 0:
+                box[0], box[1] = min(box[0], rr), max(box[1], rr + 1)
+                rs[i, _STAMP] = rs[i + 1, _STAMP] = ck[0]
 
 
 @njit(cache=True, inline="always")
-def _x_block(hs, ss, r0, r1, c0, c1, first_odd, R0, C0, W, crit, half_gain, tol):
+def _x_block(hs, ss, fb, box, rs, ck, r0, r1, c0, c1, first_odd, R0, C0, W, crit, half_gain, tol):
     """Both x-edge classes of the box, the ``first_odd`` class first, row by row (rows are independent).
 
-    Edges (c, c + 1) pair E[j] with O[j] for even c and O[j] with E[j + 1] for odd c."""
-    big = 1 << 30
-    cr0, cr1, cc0, cc1 = big, -1, big, -1
+    Edges (c, c + 1) pair E[j] with O[j] for even c and O[j] with E[j + 1] for odd c. A row is
+    skipped when it is known to move nothing (``_relax_kernel``: skip rule)."""
     we = (W + 1) >> 1
+    jo0, jo1 = (c0 - C0) >> 1, (c1 - C0 - 1) >> 1
+    je0, je1 = (c0 - C0 + 1) >> 1, (c1 - C0) >> 1
     for r in range(r0, r1):
+        i = r - R0
+        if rs[i, _STAMP] < rs[i, _EVX] and c0 >= rs[i, _XC0] and c1 <= rs[i, _XC1]:
+            continue
+        ck[0] += 1
+        rs[i, _EVX], rs[i, _XC0], rs[i, _XC1] = ck[0], c0, c1
+        ck[1] += c1 - c0
         a = (r - R0) * W
+        n1 = 0
         for t in range(2):
             odd = first_odd if t == 0 else not first_odd
             if odd:
-                j0, j1 = (c0 - C0) >> 1, (c1 - C0 - 1) >> 1
-                ea, eb, off = a + we + j0, a + 1 + j0, 1
+                n1 += _edge_run(hs, ss, a + we + jo0, a + 1 + jo0, jo1 - jo0, fb, C0 + 2 * jo0 + 1, 1, box, crit,
+                                half_gain, tol)
             else:
-                j0, j1 = (c0 - C0 + 1) >> 1, (c1 - C0) >> 1
-                ea, eb, off = a + j0, a + we + j0, 0
-            n1, k0, k1 = _pairs_at(hs, ss, ea, eb, max(j1 - j0, 0), crit, half_gain, tol)
-            if n1 > 0:
-                cr0, cr1 = min(cr0, r), max(cr1, r)
-                cc0, cc1 = min(cc0, C0 + 2 * (j0 + k0) + off), max(cc1, C0 + 2 * (j0 + k1) + off + 1)
-    return cr0, cr1, cc0, cc1
+                n1 += _edge_run(hs, ss, a + je0, a + we + je0, je1 - je0, fb, C0 + 2 * je0, 1, box, crit, half_gain,
+                                tol)
+        if n1 > 0:
+            box[0], box[1] = min(box[0], r), max(box[1], r)
+            rs[i, _STAMP] = ck[0]
 
 
 @njit(cache=True)
@@ -382,7 +403,7 @@ def _from_split(dst, src, r0, r1, R0, C0, W):
             row[C0 + W - 1] = inp[we - 1]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={"nnan", "ninf"})  # finite inputs: exact; lets LLVM use min/max instructions
 def _relax_kernel(h, s, crit, half_gain, tol, r0, r1, c0, c1, max_sweeps, floor_m, margin):
     """Relax ``h`` in place from the box [r0, r1) x [c0, c1), re-fitting the box every sweep.
 
@@ -391,19 +412,25 @@ def _relax_kernel(h, s, crit, half_gain, tol, r0, r1, c0, c1, max_sweeps, floor_
     contiguous, in-place pairs: y-edges pair a row with the next; x-edges (c, c + 1) pair
     E[k] with O[k] for even c and O[k] with E[k + 1] for odd c (column parity is absolute;
     the region starts on an even column). Only edges with both cells in the box are touched,
-    so the region is a storage window and results do not depend on ``margin``. Returns
-    (sweeps, cell_updates, converged, left_sum_m, ur0, ur1, uc0, uc1): cell_updates sums the
+    so the region is a storage window and results do not depend on ``margin``. Skip rule: an
+    edge's update is a function of its two cells only, so an edge row whose last evaluation
+    moved nothing, over a column range covering the current one, and none of whose cells has
+    changed since (per-row clocks ``rs``) would move nothing again; it is skipped, which
+    leaves every result bit-identical. Returns
+    (sweeps, cell_updates, converged, left_sum_m, ur0, ur1, uc0, uc1, cells_evaluated): cell_updates sums the
     box area over sweeps, left_sum_m the summed outflow through the world boundary, u* the
-    half-open box of all changed cells."""
+    half-open box of all changed cells, and cells_evaluated the cells whose edges were
+    evaluated (about half the summed widths of the x- and y-edge rows evaluated)."""
     nr, nc = h.shape
     big = 1 << 30
     ur0, ur1, uc0, uc1 = big, -1, big, -1
     sweeps = 0
     updates = 0
+    evaluated = 0
     left = 0.0
     converged = False
     if r1 - r0 < 1 or c1 - c0 < 1:
-        return 0, 0, True, 0.0, 0, 0, 0, 0
+        return 0, 0, True, 0.0, 0, 0, 0, 0, 0
     grow = margin
     R0, R1 = max(0, r0 - grow), min(nr, r1 + grow)
     C0, C1 = max(0, c0 - grow), min(nc, c1 + grow)
@@ -411,24 +438,30 @@ def _relax_kernel(h, s, crit, half_gain, tol, r0, r1, c0, c1, max_sweeps, floor_
     W = C1 - C0
     hs = np.empty((R1 - R0) * W)
     ss = np.empty((R1 - R0) * W)
+    fb = np.empty(W)
+    rs = _row_state(R1 - R0)
+    ck = np.zeros(2, np.int64)  # clock, summed widths of the edge rows evaluated
     _to_split(h, hs, R0, R1, R0, C0, W)
     _to_split(s, ss, R0, R1, R0, C0, W)
     while sweeps < max_sweeps:
         sweeps += 1
         updates += (r1 - r0) * (c1 - c0)
-        cr0, cr1, cc0, cc1 = big, -1, big, -1
+        box = np.array([big, -1, big, -1])  # changed rows / columns, inclusive
         # symmetric ordering: odd sweeps y-even y-odd x-even x-odd, even sweeps the reverse
         forward = (sweeps & 1) == 1
         for q in range(2):
             if (q == 0) == forward:
-                box = _y_block(hs, ss, r0, r1, c0, c1, 0 if forward else 1, R0, C0, W, crit, half_gain, tol)
+                _y_block(hs, ss, fb, box, rs, ck, r0, r1, c0, c1, 0 if forward else 1, R0, C0, W, crit, half_gain, tol)
             else:
-                box = _x_block(hs, ss, r0, r1, c0, c1, not forward, R0, C0, W, crit, half_gain, tol)
-            cr0, cr1, cc0, cc1 = min(cr0, box[0]), max(cr1, box[1]), min(cc0, box[2]), max(cc1, box[3])
+                _x_block(hs, ss, fb, box, rs, ck, r0, r1, c0, c1, not forward, R0, C0, W, crit, half_gain, tol)
+        cr0, cr1, cc0, cc1 = box[0], box[1], box[2], box[3]
         if r0 == 0 or c0 == 0 or r1 == nr or c1 == nc:
-            out, box = _sink_pass(hs, ss, r0, r1, c0, c1, nr, nc, R0, C0, W, crit, half_gain, tol, floor_m)
+            out, sb = _sink_pass(hs, ss, r0, r1, c0, c1, nr, nc, R0, C0, W, crit, half_gain, tol, floor_m)
             left += out
-            cr0, cr1, cc0, cc1 = min(cr0, box[0]), max(cr1, box[1]), min(cc0, box[2]), max(cc1, box[3])
+            cr0, cr1, cc0, cc1 = min(cr0, sb[0]), max(cr1, sb[1]), min(cc0, sb[2]), max(cc1, sb[3])
+            if sb[1] >= 0:  # the rows whose boundary cells drained changed (a superset is safe)
+                ck[0] += 1
+                rs[sb[0] - R0 : sb[1] + 1 - R0, _STAMP] = ck[0]
         if cr1 < 0:
             converged = True
             break
@@ -446,12 +479,29 @@ def _relax_kernel(h, s, crit, half_gain, tol, r0, r1, c0, c1, max_sweeps, floor_
             W = C1 - C0
             hs = np.empty((R1 - R0) * W)
             ss = np.empty((R1 - R0) * W)
+            fb = np.empty(W)
+            rs = _row_state(R1 - R0)
             _to_split(h, hs, R0, R1, R0, C0, W)
             _to_split(s, ss, R0, R1, R0, C0, W)
+    evaluated += ck[1] // 2
     if ur1 < 0:
-        return sweeps, updates, converged, left, 0, 0, 0, 0
+        return sweeps, updates, converged, left, 0, 0, 0, 0, evaluated
     _from_split(h, hs, ur0, ur1, R0, C0, W)
-    return sweeps, updates, converged, left, ur0, ur1, uc0, uc1
+    return sweeps, updates, converged, left, ur0, ur1, uc0, uc1, evaluated
+
+
+@njit(cache=True, parallel=True)
+def _relax_batch_kernel(h, s, crit, half_gain, tol, boxes, max_sweeps, floor_m, margin, out):
+    """``_relax_kernel`` on B independent worlds h[b], s[b] (B, N, N), spread over the threads (prange).
+
+    Each world runs exactly the serial kernel, so results equal B separate ``relax`` calls.
+    out[b] = (sweeps, cell_updates, converged, left_sum_m, ur0, ur1, uc0, uc1, cells_evaluated) as float64."""
+    for b in prange(h.shape[0]):
+        sw, up, cv, lf, a0, a1, a2, a3, ev = _relax_kernel(h[b], s[b], crit[b], half_gain, tol, boxes[b, 0],
+                                                           boxes[b, 1], boxes[b, 2], boxes[b, 3], max_sweeps,
+                                                           floor_m[b], margin)
+        out[b, 0], out[b, 1], out[b, 2], out[b, 3] = sw, up, cv, lf
+        out[b, 4], out[b, 5], out[b, 6], out[b, 7], out[b, 8] = a0, a1, a2, a3, ev
 
 
 def _check_field(name: str, a: np.ndarray, shape: tuple[int, ...] | None = None) -> None:
@@ -493,8 +543,47 @@ def relax(
     crit = cell_size_m * math.tan(math.radians(repose_deg))
     out = _relax_kernel(height_m, support_m, crit, 0.5 * flux_gain, tol_m, r0, r1, c0, c1, int(max_sweeps), floor_m,
                         _REGION_MARGIN)
-    sweeps, updates, converged, left, ur0, ur1, uc0, uc1 = out
-    return RelaxStats(int(sweeps), int(updates), bool(converged), float(left) * cell_size_m**2, (ur0, ur1, uc0, uc1))
+    sweeps, updates, converged, left, ur0, ur1, uc0, uc1, evaluated = out
+    return RelaxStats(int(sweeps), int(updates), bool(converged), float(left) * cell_size_m**2, (ur0, ur1, uc0, uc1),
+                      int(evaluated))
+
+
+def relax_batch(
+    height_m: np.ndarray,
+    support_m: np.ndarray,
+    repose_deg: np.ndarray | float,
+    cell_size_m: float,
+    boxes: np.ndarray | None = None,
+    flux_gain: float = 1.0,
+    tol_m: float = 1e-4,
+    max_sweeps: int = 20000,
+    floor_m: np.ndarray | float = 0.0,
+) -> list[RelaxStats]:
+    """``relax`` on B independent worlds at once: ``height_m`` (B, N, N) in place over ``support_m`` (B, N, N).
+
+    ``repose_deg`` and ``floor_m`` are scalars or (B,); ``boxes`` (B, 4) int (r0, r1, c0, c1) half-open
+    (default: whole grids). The worlds run in parallel on numba's threads (``numba.set_num_threads``);
+    each gives bit for bit what ``relax`` gives it alone."""
+    for name, a in (("height_m", height_m), ("support_m", support_m)):
+        if not (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim == 3 and a.flags.c_contiguous):
+            raise ValueError(f"{name} must be a C-contiguous 3-D float64 array (B, N, N)")
+    if support_m.shape != height_m.shape:
+        raise ValueError(f"support_m must have shape {height_m.shape}, got {support_m.shape}")
+    if np.any(height_m < support_m):
+        raise ValueError("height_m must be >= support_m everywhere (material cannot lie below the support)")
+    nb, nr, nc = height_m.shape
+    if boxes is None:
+        bx = np.tile(np.array([0, nr, 0, nc], np.int64), (nb, 1))
+    else:
+        bx = np.array([_box(tuple(b), (nr, nc)) for b in np.asarray(boxes).reshape(nb, 4)], np.int64)
+    crit = cell_size_m * np.tan(np.radians(np.broadcast_to(np.asarray(repose_deg, np.float64), (nb,))))
+    floor = np.ascontiguousarray(np.broadcast_to(np.asarray(floor_m, np.float64), (nb,)))
+    out = np.zeros((nb, 9))
+    _relax_batch_kernel(height_m, support_m, np.ascontiguousarray(crit), 0.5 * flux_gain, tol_m, bx, int(max_sweeps),
+                        floor, _REGION_MARGIN, out)
+    area = cell_size_m**2
+    return [RelaxStats(int(o[0]), int(o[1]), bool(o[2]), float(o[3]) * area, (int(o[4]), int(o[5]), int(o[6]), int(o[7])),
+                       int(o[8])) for o in out]
 
 
 def relax_numpy_reference(
@@ -1046,9 +1135,9 @@ def _relax(world: World, cut: _Cut, fail: _Fail, cfg: MiniSlopeConfig) -> _Relax
                         world.floor_m, _REGION_MARGIN)
     _mark_loosened(h, before, lr0, lc0, world.loosened, cfg.material.loosen_threshold_m)
     fp1, crop1 = _region_sums(h, cut.labels, *cut.label_box)
-    sweeps, updates, converged, left, ur0, ur1, uc0, uc1 = out
+    sweeps, updates, converged, left, ur0, ur1, uc0, uc1, evaluated = out
     a = world.cell_size_m**2
-    stats = RelaxStats(sweeps, updates, converged, left * a, (ur0, ur1, uc0, uc1))
+    stats = RelaxStats(sweeps, updates, converged, left * a, (ur0, ur1, uc0, uc1), evaluated)
     return _Relax(stats, (fp1 - fp0) * a, (crop1 - crop0) * a)
 
 
@@ -1110,6 +1199,19 @@ def settle(world: World, cfg: MiniSlopeConfig, passes: int = 3) -> RelaxStats:
     return RelaxStats(sweeps, updates, stats.converged, left, stats.changed_box)
 
 
+_CENTRES: dict[tuple[int, float], np.ndarray] = {}
+
+
+def _cell_centres(n: int, cell: float) -> np.ndarray:
+    """(2, n, n) read-only cell-centre coordinates (y, x) [m], cached per grid."""
+    out = _CENTRES.get((n, cell))
+    if out is None:
+        out = (np.mgrid[0:n, 0:n] + 0.5) * cell
+        out.flags.writeable = False
+        _CENTRES[(n, cell)] = out
+    return out
+
+
 def sample_action(world: World, cfg: MiniSlopeConfig, rng: np.random.Generator, min_material_m: float = 0.25,
                   near_xy_m: tuple[float, float] | None = None, near_radius_m: float = 3.0,
                   on_pile_m: float = 0.15) -> Action:
@@ -1128,7 +1230,7 @@ def sample_action(world: World, cfg: MiniSlopeConfig, rng: np.random.Generator, 
     ok[:margin] = ok[-margin:] = False
     ok[:, :margin] = ok[:, -margin:] = False
     if near_xy_m is not None:
-        yy, xx = (np.mgrid[0:n, 0:n] + 0.5) * cell
+        yy, xx = _cell_centres(n, cell)
         ok &= (xx - near_xy_m[0]) ** 2 + (yy - near_xy_m[1]) ** 2 <= near_radius_m**2
     on_pile = ok & (h > world.floor_m + on_pile_m)
     idx = np.flatnonzero(on_pile if on_pile.any() else ok)

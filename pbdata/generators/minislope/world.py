@@ -184,6 +184,23 @@ def hidden_params(world: World) -> dict[str, np.ndarray | float]:
 # --------------------------------------------------------------------------------------
 
 
+_K2_CACHE: dict[tuple[int, float], np.ndarray] = {}
+
+
+def _neg_quarter_k2(m: int, cell_size_m: float) -> np.ndarray:
+    """-0.25 |k|^2 (m, m) of the FFT grid (cached per size; read-only)."""
+    key = (m, cell_size_m)
+    out = _K2_CACHE.get(key)
+    if out is None:
+        k = 2.0 * math.pi * np.fft.fftfreq(m, d=cell_size_m)
+        out = -0.25 * (k[:, None] ** 2 + k[None, :] ** 2)
+        out.flags.writeable = False
+        if len(_K2_CACHE) > 64:
+            _K2_CACHE.clear()
+        _K2_CACHE[key] = out
+    return out
+
+
 def smooth_field(rng: np.random.Generator, n: int, cell_size_m: float, corr_m: float) -> np.ndarray:
     """(n, n) zero-mean, unit-std Gaussian random field with Gaussian covariance of length ``corr_m`` [m].
 
@@ -191,9 +208,15 @@ def smooth_field(rng: np.random.Generator, n: int, cell_size_m: float, corr_m: f
     pad = int(math.ceil(2.0 * corr_m / cell_size_m))
     m = n + 2 * pad
     noise = rng.standard_normal((m, m))
-    k = 2.0 * math.pi * np.fft.fftfreq(m, d=cell_size_m)
-    k2 = k[:, None] ** 2 + k[None, :] ** 2
-    field = np.fft.ifft2(np.fft.fft2(noise) * np.exp(-0.25 * k2 * corr_m**2)).real[pad : pad + n, pad : pad + n]
+    spec = np.fft.fft2(noise)
+    spec *= np.exp(_neg_quarter_k2(m, cell_size_m) * corr_m**2)
+    # ifft2 = ifft over the last axis, then over the first; the first-axis pass runs only on the
+    # kept columns (1-D transforms are independent per line, so this is bit-identical)
+    # kept columns (1-D transforms are independent per line, so this is bit-identical); the result
+    # lands in an (m, m) buffer so mean and std reduce over the same memory layout as before
+    buf = np.empty((m, m), np.complex128)
+    np.fft.ifft(np.fft.ifft(spec, axis=1)[:, pad : pad + n], axis=0, out=buf[:, pad : pad + n])
+    field = buf.real[pad : pad + n, pad : pad + n]
     std = field.std()
     return (field - field.mean()) / (std if std > 0 else 1.0)
 
@@ -279,6 +302,28 @@ def render_geometry(geom: Geometry, cfg: MiniSlopeConfig) -> tuple[np.ndarray, n
     return w.floor_m + z + deposit, deposit, dug
 
 
+_RENDER_CACHE: dict = {}
+_RENDER_CACHE_SIZE = 8
+
+
+def _render_cached(geom: Geometry, cfg: MiniSlopeConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``render_geometry`` with a small per-process cache (copies out): matched groups render one
+    geometry for the base and every variant; the render is deterministic in (geometry, world config)."""
+    key = (geom, cfg.world)
+    try:
+        hit = _RENDER_CACHE.get(key)
+    except TypeError:  # unhashable config: render directly
+        return render_geometry(geom, cfg)
+    if hit is None:
+        hit = render_geometry(geom, cfg)
+        for a in hit:
+            a.flags.writeable = False
+        if len(_RENDER_CACHE) >= _RENDER_CACHE_SIZE:
+            _RENDER_CACHE.pop(next(iter(_RENDER_CACHE)))
+        _RENDER_CACHE[key] = hit
+    return hit[0].copy(), hit[1].copy(), hit[2].copy()
+
+
 def sample_material(cfg: MiniSlopeConfig, rng: np.random.Generator) -> Material:
     """Draw the hidden material scalars uniformly from the config ranges (fixed draw order)."""
     mc = cfg.material
@@ -303,7 +348,7 @@ def make_world(
     mc, w = cfg.material, cfg.world
     if not isinstance(geometry, Geometry):
         geometry = sample_geometry(cfg, rng, geometry)
-    height, deposit, dug = render_geometry(geometry, cfg)
+    height, deposit, dug = _render_cached(geometry, cfg)
     drawn = sample_material(cfg, rng)
     material = drawn if material is None else material
     depth_mean = rng.uniform(*mc.support_depth_m)

@@ -156,6 +156,25 @@ def test_numba_kernel_equals_numpy_reference(worlds):
         assert st1.left_world_m3 == pytest.approx(st2.left_world_m3, rel=1e-12, abs=1e-15)
 
 
+def test_relax_batch_equals_separate_relax_calls():
+    """The batched (B, N, N) kernel (numba threads over the batch) gives each world what ``relax`` gives it alone."""
+    from pbdata.generators.minislope.physics import relax_batch
+
+    rng = np.random.default_rng(4)
+    h0 = rng.random((5, 40, 40)) * 2.0
+    s = h0 - rng.random((5, 40, 40)) * 0.7
+    repose = np.array([31.0, 33.0, 35.0, 37.0, 39.0])
+    boxes = np.array([[0, 40, 0, 40], [10, 20, 12, 30], [18, 22, 17, 23], [0, 5, 0, 40], [30, 40, 30, 40]])
+    hb = h0.copy()
+    stats = relax_batch(hb, s, repose, 0.25, boxes, 1.0, 1e-4, 100000, 0.0)
+    for b in range(5):
+        h1 = h0[b].copy()
+        st = relax(h1, s[b], repose[b], 0.25, tuple(boxes[b]), 1.0, 1e-4, 100000, 0.0)
+        assert np.array_equal(hb[b], h1)
+        assert stats[b] == st
+        assert 0 < st.cells_evaluated <= st.cell_updates
+
+
 def test_edge_flux_ledger_equals_region_volume_change():
     """Summed antisymmetric edge fluxes into a region equal the region's volume change (the q ledger)."""
     rng = np.random.default_rng(1)
@@ -270,8 +289,8 @@ def test_perf_measure_smoke():
     """perf.measure runs at a tiny size and reports positive rates and a closed volume budget."""
     from pbdata.generators.minislope import perf
 
-    out = perf.measure(seconds=0.05, processes=1, worlds=1, scoops_per_world=3)
+    out = perf.measure(seconds=0.05, processes=1, worlds=1, scoops_per_world=3, batch=2)
     for key in ("relax_cell_updates_per_s", "memcpy_ceiling_cell_updates_per_s", "numpy_reference_cell_updates_per_s",
-                "scoops_per_s", "scoops_per_s_with_copy"):
+                "scoops_per_s", "scoops_per_s_with_copy", "relax_batched_cell_updates_per_s"):
         assert out[key] > 0
     assert out["volume_budget_worst_rel_error"] < 1e-9
