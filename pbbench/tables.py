@@ -112,18 +112,33 @@ def table2(ctx: RunContext) -> tuple[list[lb.Row], dict]:
 
 
 TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {"table1": table1, "table2": table2}
-NAMES = tuple(TABLES) + ("all",)
+FIGURES = ("fig-ambiguity", "fig-terrain")
+NAMES = tuple(TABLES) + FIGURES + ("all",)
+
+
+def figure(name: str, ctx: RunContext, command: str) -> list[Path]:
+    """Data figures: the ambiguity pair (Fig. 1) and a terrain transition (Fig. 5b style)."""
+    from pbbench import figures
+
+    out = lb.output_dir(ctx.scale) if ctx.root == lb.RUNS else ctx.root / ctx.scale
+    out = out / "figures"
+    if name == "fig-ambiguity":
+        return figures.ambiguity(ctx.store("ambiguity"), out / "fig1_ambiguity", command)
+    return figures.terrain_transition(ctx.store("sequential"), out / "fig5b_terrain_transition", command)
 
 
 def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str = "cpu", progress: bool = True,
         command: str | None = None, root: Path | None = None) -> list[Path]:
     """Run one table (or ``all``) and write its leaderboard; return the written paths."""
-    names: Sequence[str] = tuple(TABLES) if name == "all" else (name,)
+    names: Sequence[str] = tuple(TABLES) + FIGURES if name == "all" else (name,)
     n_seeds = seeds if seeds is not None else (3 if scale == "paper" else 1)
     kw = {"root": root} if root is not None else {}
     ctx = RunContext(scale=scale, seeds=tuple(range(n_seeds)), device=device, progress=progress, **kw)
     paths = []
     for n in names:
+        if n in FIGURES:
+            paths += figure(n, ctx, command or f"pbbench run {n} --scale {scale}")
+            continue
         t0 = time.time()
         rows, meta = TABLES[n](ctx)
         prov = lb.provenance(command or f"pbbench run {n} --scale {scale} --seeds {n_seeds} --device {device}",

@@ -50,3 +50,17 @@ def test_table2_smoke_interventions_and_tile_counts(tmp_root):
     sparse = float(rows[("PileBelief", "tiles_read_sparse")]["ours"])
     dense = float(rows[("Response + dense", "tiles_read_dense")]["ours"])
     assert 0 < sparse <= 12 and sparse <= dense
+
+
+@pytest.mark.parametrize("name, stem", [("fig-ambiguity", "fig1_ambiguity"), ("fig-terrain", "fig5b_terrain_transition")])
+def test_figure_commands_write_images(tmp_root, name, stem):
+    """Each figure command writes a non-empty PNG of the expected size, a PDF, and its command."""
+    from PIL import Image
+
+    paths = tables.run(name, scale="smoke", progress=False, root=tmp_root)
+    png = tmp_root / "smoke" / "figures" / f"{stem}.png"
+    assert png in paths and png.stat().st_size > 10_000
+    w, h = Image.open(png).size
+    assert w > 800 and h > 300
+    assert (tmp_root / "smoke" / "figures" / f"{stem}.pdf").stat().st_size > 5_000
+    assert name in (tmp_root / "smoke" / "figures" / f"{stem}.txt").read_text()
