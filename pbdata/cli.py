@@ -41,6 +41,8 @@ def _parser() -> argparse.ArgumentParser:
 
     ms.add_argument("--panel", required=True, choices=sorted(PANELS), help="which controlled panel to generate")
     _common_generate_flags(ms)
+    mpm = gsub.add_parser("mpm", help="Newton/MPM granular excavation collection (paper App. C); needs the mpm extra")
+    _common_generate_flags(mpm)
     return p
 
 
@@ -139,6 +141,10 @@ def _run(args: argparse.Namespace) -> int:
             from pbdata.generators.minislope.panels import plan
 
             p = plan(args.panel, scale=args.scale, seed=args.seed)
+        else:
+            from pbdata.generators.mpm import plan as mpm_plan
+
+            p = mpm_plan(args.scale, seed=args.seed, progress=not args.no_progress and args.workers == 1)
         if args.batch_units:
             p.batch_units = args.batch_units
         store = generate.run(p, args.out, mode=mode, progress=not args.no_progress, workers=args.workers)

@@ -30,7 +30,7 @@ def store_path(tmp_path):
     return path
 
 
-@pytest.mark.parametrize("cmd", [[], ["info"], ["validate"], ["view"], ["generate"], ["generate", "minislope"]])
+@pytest.mark.parametrize("cmd", [[], ["info"], ["validate"], ["view"], ["generate"], ["generate", "minislope"], ["generate", "mpm"]])
 def test_every_command_has_help(cmd):
     """`--help` works for every command and exits 0."""
     r = pbdata(*cmd, "--help", check=True)

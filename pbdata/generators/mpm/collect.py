@@ -8,6 +8,7 @@ scoops). Every scoop becomes one record, failed ones included (valid False, NaN 
 
 from __future__ import annotations
 
+import importlib.util
 import logging
 import math
 import zlib
@@ -15,11 +16,12 @@ from collections.abc import Callable
 
 import numpy as np
 
+from pbdata.errors import PbdataError
 from pbdata.generate import Plan
 from pbdata.generators.mpm.config import MpmConfig, SegmentSpec, config_for_scale
 from pbdata.generators.mpm.controller import CONTROLLER_VISIBLE, draw_scoop
 from pbdata.generators.mpm.materials import GROUPS
-from pbdata.generators.mpm.scene import REMOVED, draw_heaps, lattice
+from pbdata.generators.mpm.scene import draw_heaps, lattice
 from pbdata.schema import CROP_SHAPE, CropGrid, Episode, Record
 
 log = logging.getLogger("pbdata.mpm")
@@ -37,6 +39,7 @@ HIDDEN_FIELDS: dict[str, tuple[str, tuple[int, ...]]] = {
     "peak_force_raw_kn": ("float64", ()),
     "hold_load_kg": ("float64", ()),
     "hold_force_z_kn": ("float64", ()),
+    "hull_load_kg": ("float64", ()),
     "drag_travel_m": ("float64", ()),
     "unloaded_m3": ("float64", ()),
     "particle_volume_l": ("float64", ()),
@@ -69,6 +72,10 @@ def plan(
     scale: smoke | paper | large (``config_for_scale``); config overrides it when given.
     on_scoop: called after every scoop with a dict of its ids and timings (also logged).
     """
+    missing = [m for m in ("newton", "warp") if importlib.util.find_spec(m) is None]
+    if missing:
+        raise PbdataError(f"pbdata generate mpm needs {' and '.join(missing)}: pip install -e '.[mpm]' "
+                          "(tested: newton==1.8.0, warp-lang==1.19.0)")
     cfg = config or config_for_scale(scale, seed)
     hidden = dict(HIDDEN_FIELDS)
     if cfg.record_timing:
@@ -166,6 +173,7 @@ def _record(cfg, u, i, spec, sseed, sp, res, pre_h, pre_v, post_h, post_v, settl
     hidden.update(
         target_load_kn=np.float64(sp.target_load_kn), peak_force_raw_kn=np.float64(res.peak_force_raw_kn),
         hold_load_kg=np.float64(res.hold_load_kg), hold_force_z_kn=np.float64(res.hold_force_z_kn),
+        hull_load_kg=np.float64(res.hull_load_kg),
         drag_travel_m=np.float64(res.drag_travel_m), unloaded_m3=np.float64(res.unloaded_m3),
         particle_volume_l=np.float64(cfg.solver.particle_volume_l), dynamic_count=np.int64(res.dynamic_count),
         boundary_motion_m=np.float64(res.boundary_motion_m), steps=np.int64(res.steps),
@@ -182,4 +190,4 @@ def _bar(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit="scoop", disable=not enabled, leave=False, position=1)
 
 
-__all__ = ["HIDDEN_FIELDS", "REMOVED", "build_scene", "plan", "run_segment", "scene_seed"]
+__all__ = ["HIDDEN_FIELDS", "build_scene", "plan", "run_segment", "scene_seed"]

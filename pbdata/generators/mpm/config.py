@@ -167,11 +167,11 @@ class ControllerConfig:
     estimate reaches ``curl_load_frac`` of the density-derived target load.
     """
 
-    travel_m: tuple[float, float] = (1.0, 2.0)
+    travel_m: tuple[float, float] = (0.8, 1.6)
     """Range of the planned drag travel [m] (action feature)."""
     depth_m: tuple[float, float] = (0.20, 0.45)
     """Range of the planned lip depth below the pre-scoop surface [m] (action feature)."""
-    speed_mps: tuple[float, float] = (0.30, 0.60)
+    speed_mps: tuple[float, float] = (0.50, 0.90)
     """Range of the planned drag speed [m/s] (action feature)."""
     curl_deg: tuple[float, float] = (60.0, 90.0)
     """Range of the planned curl about the hinge [deg] (action feature)."""
@@ -181,33 +181,33 @@ class ControllerConfig:
     """Entry points spread +- this across the working direction [m]."""
     entry_height_m: tuple[float, float] = (0.25, 0.6)
     """Range of the surface height at which the lip enters the face [m]."""
-    approach_distance_m: float = 0.4
+    approach_distance_m: float = 0.3
     """Lip start distance behind the entry [m]."""
     approach_height_m: float = 0.15
     """Lip start height above the entry surface [m]."""
-    approach_speed_mps: float = 0.6
+    approach_speed_mps: float = 0.8
     """Approach speed of the lip [m/s]."""
     attack_deg: float = 30.0
     """Floor pitch below horizontal during approach, lip first [deg]."""
     penetration_deg: float = 35.0
     """Angle of the penetration path below horizontal [deg]."""
-    penetration_speed_mps: float = 0.4
+    penetration_speed_mps: float = 0.6
     """Penetration speed of the lip [m/s]."""
     drag_pitch_deg: float = 8.0
     """Floor pitch below horizontal during drag [deg]."""
-    curl_rate_dps: float = 90.0
+    curl_rate_dps: float = 120.0
     """Curl rate [deg/s]."""
-    lift_m: float = 0.6
-    """Lift of the hinge after the curl [m]."""
-    lift_speed_mps: float = 0.5
+    lift_m: float = 0.8
+    """Lift of the hinge after the curl [m]; enough to clear the trench, so the hold weighs the load alone."""
+    lift_speed_mps: float = 1.0
     """Lift speed [m/s]."""
-    hold_s: float = 0.3
+    hold_s: float = 0.25
     """Static hold for weighing after the lift [s]."""
-    retreat_m: float = 1.0
+    retreat_m: float = 0.6
     """Retreat of the hinge back along the heading (and up by a third of it) [m]."""
-    retreat_speed_mps: float = 0.6
+    retreat_speed_mps: float = 1.0
     """Retreat speed [m/s]."""
-    accel_mps2: float = 2.0
+    accel_mps2: float = 3.0
     """Linear acceleration limit of every translation phase [m/s2]."""
     accel_dps2: float = 360.0
     """Angular acceleration limit of the curl [deg/s2]."""
@@ -222,7 +222,7 @@ class ControllerConfig:
     """Steps between payload / retreat-force checks (25 ms at 240 Hz) [-]."""
     retreat_force_limit_kn: float = 6.0
     """Retreat aborts (incomplete_retreat) when the 50 ms-smoothed horizontal force exceeds this [kN]."""
-    post_settle_s: float = 0.3
+    post_settle_s: float = 0.2
     """Settling after unloading, bucket parked, before the post-scoop scan [s]."""
     force_smooth_s: float = 0.05
     """Moving-average window of the stored peak force [s] (issue 7: 50 ms)."""
@@ -367,7 +367,7 @@ def paper_segments() -> tuple[SegmentSpec, ...]:
     the same source and group, giving 35 source/scenario/seed groups.
     """
     rows: list[tuple[str, int, str, int, int]] = []  # (source, group, wave, scene_index, scoops)
-    initial = [(1400, 2, 10), (1475, 5, 8), (1550, 3, 8), (1625, 2, 9), (1700, 2, 7), (1775, 2, 6), (1850, 2, 6)]
+    initial = [(1400, 4, 10), (1475, 5, 8), (1550, 3, 8), (1625, 2, 9), (1700, 2, 7), (1775, 2, 6), (1850, 2, 6)]
     scene = {"mpm-10m-a": 0, "mpm-10m-b": 0}
     for group, n_seg, scoops in initial:
         for k in range(n_seg):
@@ -378,7 +378,7 @@ def paper_segments() -> tuple[SegmentSpec, ...]:
     i1625 = [i for i, r in enumerate(rows) if r[1] == 1625][1]
     rows[i1625] = rows[i1625][:4] + (8,)
     added = [("mpm-15m", 1400, 11) for _ in range(11)]
-    added += [("mpm-10m-a", 1400, 10), ("mpm-10m-b", 1400, 10), ("mpm-10m-a", 1400, 10), ("mpm-10m-b", 1400, 10)]
+    added += [(src, 1400, 10) for src in ("mpm-10m-a", "mpm-10m-b", "mpm-10m-a", "mpm-10m-b", "mpm-10m-a")]
     scene15 = 0
     first_1400_a = next(r[3] for r in rows if r[0] == "mpm-10m-a" and r[1] == 1400)
     first_1475_b = next(r[3] for r in rows if r[0] == "mpm-10m-b" and r[1] == 1475)
@@ -411,12 +411,12 @@ def config_for_scale(scale: str, seed: int = 0, **overrides: Any) -> MpmConfig:
             scale="smoke",
             seed=seed,
             solver=SolverConfig(rigid_plastic=True),
-            scene=SceneConfig(task_side_m=2.8, heap_count=(1, 1), heap_height_m=(0.5, 0.5), crest_flat_m=(0.15, 0.2),
+            scene=SceneConfig(task_side_m=2.8, heap_count=(1, 1), heap_height_m=(0.6, 0.6), crest_flat_m=(0.15, 0.2),
                               edge_clear_m=0.3, settle_min_s=0.3, settle_max_s=3.0),
-            controller=ControllerConfig(travel_m=(0.5, 0.7), depth_m=(0.15, 0.25), speed_mps=(0.8, 1.0),
-                                        curl_deg=(70.0, 80.0), entry_height_m=(0.15, 0.25), heading_spread_deg=20.0,
+            controller=ControllerConfig(travel_m=(0.5, 0.7), depth_m=(0.2, 0.3), speed_mps=(0.8, 1.0),
+                                        curl_deg=(70.0, 80.0), entry_height_m=(0.2, 0.3), heading_spread_deg=20.0,
                                         lateral_spread_m=0.3, approach_distance_m=0.15, approach_speed_mps=1.0,
-                                        penetration_speed_mps=0.8, curl_rate_dps=200.0, lift_m=0.25,
+                                        penetration_speed_mps=0.8, curl_rate_dps=200.0, lift_m=0.5,
                                         lift_speed_mps=1.0, hold_s=0.15, retreat_m=0.25, retreat_speed_mps=1.0,
                                         accel_mps2=6.0, accel_dps2=1000.0, post_settle_s=0.1),
             segments=smoke_segments(),

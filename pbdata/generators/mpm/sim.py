@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from pbdata.generators.mpm.config import MpmConfig
-from pbdata.generators.mpm.controller import G_MPS2, ScoopPlan, Trajectory, sample_map
+from pbdata.generators.mpm.controller import G_MPS2, ScoopPlan, Trajectory
 from pbdata.generators.mpm.materials import Material
 from pbdata.generators.mpm.scene import (
     DYNAMIC,
@@ -55,7 +55,10 @@ def setup_warp(cache_dir: str | None = None):
     """Import and initialise warp with an explicit kernel cache directory; return the module."""
     import warp as wp
 
-    wp.config.quiet = True
+    if hasattr(wp, "LOG_WARNING"):  # warp >= 1.19: no banner, no per-module load lines
+        wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
+    else:
+        wp.config.quiet = True
     if wp.config.kernel_cache_dir is None:  # honoured by wp.init(); kept if the caller set one
         wp.config.kernel_cache_dir = os.path.realpath(cache_dir or default_cache_dir())
     wp.init()
@@ -79,6 +82,8 @@ class ScoopResult:
     """Mass in the counting box at the end of the hold [kg]."""
     hold_force_z_kn: float
     """Mean downward force on the bucket over the second half of the hold [kN]."""
+    hull_load_kg: float
+    """Mass within a voxel of the bucket (cavity, walls, material resting on them) at the end of the hold [kg]."""
     drag_travel_m: float
     unloaded_m3: float
     """Volume removed from the scene when the bucket was emptied [m3]."""
@@ -273,8 +278,8 @@ class MpmScene:
             self._ground.zero_()
         self._slot = 0
 
-    def _box_mass(self, lo: np.ndarray, hi: np.ndarray) -> tuple[float, np.ndarray]:
-        """Mass of live particles in a bucket-frame box at the current pose [kg], and the mask."""
+    def _box_mass(self, lo: np.ndarray, hi: np.ndarray, mask: bool = False) -> tuple[float, np.ndarray | None]:
+        """Mass of live particles in a bucket-frame box at the current pose [kg], and (if asked) the mask."""
         wp = self._wp
         hinge, yaw, pitch = self._pose
         inv = wp.transform_inverse(self._wp_transform(hinge, yaw, pitch))
@@ -282,7 +287,8 @@ class MpmScene:
         wp.launch(self._k.box_mass, dim=self.n, device=self.device,
                   inputs=[self.state_0.particle_q, self._mass_true, self._live, inv, wp.vec3(*lo), wp.vec3(*hi)],
                   outputs=[self._inside, self._total])
-        return float(self._total.numpy()[0]), self._inside.numpy().astype(bool, copy=True)
+        total = float(self._total.numpy()[0])
+        return total, (self._inside.numpy().astype(bool, copy=True) if mask else None)
 
     def _mark_swept(self) -> None:
         wp = self._wp
@@ -360,18 +366,26 @@ class MpmScene:
         return self._measure(plan, drive, unloaded, stay, pre_q, post_q, solver_s, time.perf_counter() - t_start)
 
     def _surface(self, plan: ScoopPlan, world_map: np.ndarray, grid: CropGrid):
-        """Pre-scoop surface along the heading: u [m] -> height [m], averaged across the bucket width."""
+        """Pre-scoop surface along the heading: u [m] -> height [m].
+
+        Bilinear samples of the 0.25 m world map on three lines across the bucket width,
+        averaged, then smoothed by a 0.45 m moving average: the lip path must be smooth,
+        since a kinematic bucket that jumps a cell step in one 1/240 s step hits the
+        material at metres per second (a force spike of hundreds of kN).
+        """
         c, s = math.cos(plan.heading_rad), math.sin(plan.heading_rad)
         half = 0.5 * self.cfg.bucket.inner_width_m
-        lines = (-half, 0.0, half)
+        us = np.arange(-3.0, plan.travel_m + 3.0, 0.05)
+        prof = np.zeros(us.shape)
+        for v in (-half, 0.0, half):
+            pts = np.stack([plan.entry_x_m + us * c - v * s, plan.entry_y_m + us * s + v * c], axis=1)
+            prof += _bilinear(world_map, grid.world_cell_m, pts) / 3.0
+        w = 9
+        padded = np.pad(prof, w // 2, mode="edge")
+        prof = np.convolve(padded, np.ones(w) / w, mode="valid")
 
         def surface(u: np.ndarray) -> np.ndarray:
-            u = np.atleast_1d(u)
-            z = np.zeros(u.shape)
-            for v in lines:
-                pts = np.stack([plan.entry_x_m + u * c - v * s, plan.entry_y_m + u * s + v * c], axis=1)
-                z += sample_map(world_map, grid.world_cell_m, pts)
-            return z / len(lines)
+            return np.interp(np.atleast_1d(u), us, prof)
 
         return surface
 
@@ -396,7 +410,7 @@ class MpmScene:
         self._alloc_history(cap)
         count_lo, count_hi = self.count_box()
         smooth = max(1, int(round(c.force_smooth_s / self.dt)))
-        hold_from, hold_load, failure = None, math.nan, ""
+        hold_from, hold_load, hull_load, failure = None, math.nan, math.nan, ""
         hinge, pitch = traj.pose()
         start = (hinge, plan.heading_rad, pitch)
         self._set_bucket(start, start)  # teleport from the park pose to the approach start
@@ -419,6 +433,7 @@ class MpmScene:
                 hold_from = k - 1
             if phase == "hold" and traj.phase != "hold":  # the hold just ended: weigh
                 hold_load, _ = self._box_mass(count_lo, count_hi)
+                hull_load, _ = self._box_mass(*self._hull)
                 hold_to = k
             if c.load_check_steps and k % c.load_check_steps == 0:
                 if traj.phase == "drag":
@@ -439,12 +454,13 @@ class MpmScene:
             mid = hold_from + (hold_to - hold_from) // 2
             hold_fz = float(-force[mid:hold_to, 2].mean() / 1000.0)
         return {"force_n": force, "steps": k, "failure": failure, "hold_load_kg": hold_load, "hold_fz_kn": hold_fz,
+                "hull_load_kg": hull_load,
                 "drag_travel_m": traj.drag_travel_m(), "solver_s": solver_s, "phase": np.array(phases, np.int8)}
 
     def _unload(self) -> np.ndarray:
         """Empty the bucket where it stopped: its particles leave the scene. Returns their mask."""
         lo, hi = self._hull
-        _mass, inside = self._box_mass(lo, hi)
+        _mass, inside = self._box_mass(lo, hi, mask=True)
         if inside.any():
             status = self.status.copy()
             status[inside] = REMOVED
@@ -488,7 +504,7 @@ class MpmScene:
             peak_force_raw_kn=float(mag.max()) / 1000.0,
             boundary_flow_m3=q_m3 if valid else nan,
             failure_volume_m3=r_m3 if valid else nan,
-            hold_load_kg=drive["hold_load_kg"], hold_force_z_kn=drive["hold_fz_kn"],
+            hold_load_kg=drive["hold_load_kg"], hold_force_z_kn=drive["hold_fz_kn"], hull_load_kg=drive["hull_load_kg"],
             drag_travel_m=drive["drag_travel_m"], unloaded_m3=float(unloaded.sum()) * vol,
             dynamic_count=int((self.status == DYNAMIC).sum() + unloaded.sum()), boundary_motion_m=boundary,
             steps=drive["steps"], solver_s=solver_s, wall_s=wall_s, force_n=force, phase=drive["phase"],
@@ -524,6 +540,19 @@ def _duration_bound_s(plan: ScoopPlan, c) -> float:
     vmin = min(c.approach_speed_mps, c.penetration_speed_mps, plan.speed_mps, c.lift_speed_mps, c.retreat_speed_mps)
     t = lin / vmin + plan.curl_deg / c.curl_rate_dps + c.hold_s + 7 * (5.0 / c.accel_mps2)
     return 2.0 * t + 1.0
+
+
+def _bilinear(world_map: np.ndarray, cell_m: float, pts: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of a [iy, ix] cell-centred map at world points (M, 2) [m]."""
+    n = world_map.shape[0]
+    fx = np.clip(pts[:, 0] / cell_m - 0.5, 0.0, n - 1.0)
+    fy = np.clip(pts[:, 1] / cell_m - 0.5, 0.0, n - 1.0)
+    x0 = np.minimum(fx.astype(np.int64), n - 2)
+    y0 = np.minimum(fy.astype(np.int64), n - 2)
+    tx, ty = fx - x0, fy - y0
+    m = world_map
+    return ((1 - ty) * ((1 - tx) * m[y0, x0] + tx * m[y0, x0 + 1])
+            + ty * ((1 - tx) * m[y0 + 1, x0] + tx * m[y0 + 1, x0 + 1]))
 
 
 def _quat(heading: float, pitch: float) -> np.ndarray:

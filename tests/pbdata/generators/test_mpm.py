@@ -141,7 +141,7 @@ def test_lifted_load_matches_vertical_force(scooped):
     """Match the counted load of the lifted, held bucket to its vertical force / g within 10 %."""
     _cfg, _scene, res, _n0 = scooped
     assert res.valid, res.failure_reason
-    assert res.hold_load_kg > 50.0
+    assert res.hold_load_kg > 20.0  # tiny scene: ~50 kg
     assert res.hold_force_z_kn * 1000.0 / 9.81 == pytest.approx(res.hold_load_kg, rel=0.10)
     assert res.bucket_volume_m3 == pytest.approx(res.hold_load_kg / 1850.0)
 
@@ -206,3 +206,30 @@ def test_scene_config_rejects_bad_tolerance():
     """Name settle_force_tol and its value when it is out of range."""
     with pytest.raises(ValueError, match="settle_force_tol"):
         SceneConfig(settle_force_tol=0.0)
+
+
+@pytest.mark.slow
+def test_active_region_holds_the_shell_still(newton_ok):
+    """Keep kinematic-ring particles at rest and inactive ones untouched during a scoop."""
+    from pbdata.generators.mpm.collect import build_scene, scene_seed
+    from pbdata.generators.mpm.config import ActiveConfig
+    from pbdata.generators.mpm.controller import draw_scoop
+    from pbdata.generators.mpm.scene import DYNAMIC, INACTIVE, KINEMATIC
+    from pbdata.schema import CropGrid
+
+    cfg = dataclasses.replace(_tiny_cfg(), active=ActiveConfig(margin_m=0.2, shell_m=0.2, watch_m=0.15))
+    spec = cfg.segments[0]
+    scene = build_scene(cfg, spec, scene_seed(0, spec))
+    scene.settle()
+    wm = scene.world_map()
+    sp = draw_scoop(np.random.default_rng(1), wm, CropGrid().world_cell_m, 0.0, (15.0, 15.0), 2.8, 1850.0,
+                    cfg.controller)
+    q0 = scene.positions()
+    res = scene.scoop(sp, wm)
+    moved = np.linalg.norm(scene.positions() - q0, axis=1)
+    st = scene.status
+    assert res.valid and (st == KINEMATIC).any() and (st == INACTIVE).any()
+    assert moved[st == KINEMATIC].max() < 1e-3
+    assert moved[st == INACTIVE].max() == 0.0
+    assert moved[st == DYNAMIC].max() > 0.1
+    assert res.boundary_motion_m > 0.05  # a 0.2 m margin is too small, and the diagnostic says so
