@@ -55,6 +55,10 @@ def _perf(args: argparse.Namespace) -> int:
         from pbdata.generators.minislope.perf import measure
 
         result = measure(seconds=args.seconds)
+    else:
+        from pbbench.models.perf import measure_train_speed
+
+        result = measure_train_speed(seconds=args.seconds)
     if args.json:
         print(json.dumps(result, indent=2))
     else:
