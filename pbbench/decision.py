@@ -41,31 +41,16 @@ from torch import nn
 
 from pbbench.features import action_features
 from pbbench.models.base import Belief, Obs, WorldModel, obs_from_batch
+from pbbench.protocols.metrics import decision_scores
+from pbdata.utility import utility  # App. E utility, shared with the generators and protocols
 
-UTILITY_SCALES = {"V": 1.0, "F": 100.0, "R": 1.0, "travel": 1.0, "speed": 1.0}
-"""Units of the utility terms: m3, kN, m3, m, m/s (App. E)."""
-UTILITY_WEIGHTS = {"V": 1.0, "F": -0.22, "R": -0.18, "travel": -0.055, "speed": -0.04}
 AUX_SCALES = (1.5, 100.0, 0.5)
 """Scales of the auxiliary outcome targets [V m3, F kN, R m3] (joint-score scales)."""
 
 
-def utility(outcome: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """U (...) from outcomes (..., 4) = [V, F, q, R] and actions (..., 8) (Eq. 6)."""
-    w, s = UTILITY_WEIGHTS, UTILITY_SCALES
-    return (w["V"] * outcome[..., 0] / s["V"] + w["F"] * outcome[..., 1] / s["F"] + w["R"] * outcome[..., 3] / s["R"]
-            + w["travel"] * action[..., 2] / s["travel"] + w["speed"] * action[..., 4] / s["speed"])
-
-
 def decision_metrics(score: torch.Tensor, util: torch.Tensor) -> dict[str, float]:
     """Regret, top-1 accuracy and pairwise ordering accuracy of scores (B, C) against utilities (B, C)."""
-    pick = score.argmax(1)
-    best = util.max(1).values
-    regret = (best - util.gather(1, pick[:, None])[:, 0]).mean()
-    top1 = (pick == util.argmax(1)).float().mean()
-    du, ds = util[:, :, None] - util[:, None, :], score[:, :, None] - score[:, None, :]
-    pairs = du > 0
-    pairwise = ((ds > 0) & pairs).sum() / pairs.sum().clamp_min(1)
-    return {"regret": float(regret), "top1": float(top1), "pairwise": float(pairwise)}
+    return decision_scores(score.detach().cpu().numpy(), util.detach().cpu().numpy())
 
 
 @dataclasses.dataclass(frozen=True)
