@@ -39,6 +39,7 @@ from pbbench.features import DELTA_SCALE_M, JOINT_SCALES
 from pbbench.models import HISTORY_MODELS, MODELS, build_model
 from pbbench.models.base import Belief, Event, Obs, WorldModel, events_from_batch, obs_from_batch
 from pbbench.models.local import LocalConfig, LocalModel, LocalOutput, LocalPrior
+from pbbench.protocols.metrics import joint_error
 from pbdata.dataset import TransitionView
 
 CHECKPOINT_FORMAT = "pbbench-checkpoint/1"
@@ -536,7 +537,7 @@ def evaluate(model: WorldModel, data: TensorData, cfg: TrainConfig | None = None
     out = {f"loss_{k}": v / len(data) for k, v in sums.items()}
     e_h, e_r = err_h / max(n_h, 1), (err_r / n_r.clamp_min(1)).tolist()
     out.update({"height_mae_m": e_h, **{f"{n}_mae": e for n, e in zip(("V", "F", "q", "R"), e_r)}})
-    out["J"] = 0.5 * (e_h / DELTA_SCALE_M + 0.25 * sum(e / c for e, c in zip(e_r, JOINT_SCALES)))
+    out["J"] = joint_error(e_h, e_r)
     return out
 
 
