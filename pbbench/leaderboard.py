@@ -96,9 +96,9 @@ PROVENANCE_KEYS = ("command", "commit", "datasets", "config", "seeds", "device",
 
 
 def provenance(command: str, datasets: dict[str, str], config: dict, seeds: Sequence[int], device: str,
-               wall_time_s: float, scale: str, title: str = "") -> dict:
-    """Everything needed to rebuild a result: exact command, commit, dataset content hashes,
-    config, seeds, device and wall time."""
-    return {"title": title, "command": command, "commit": git_commit(), "datasets": dict(datasets),
+               wall_time_s: float, scale: str, title: str = "", commit: str | None = None) -> dict:
+    """Everything needed to rebuild a result: exact command, commit (of the code that ran,
+    captured when the run started), dataset content hashes, config, seeds, device and wall time."""
+    return {"title": title, "command": command, "commit": commit or git_commit(), "datasets": dict(datasets),
             "config": config, "seeds": list(seeds), "device": device_name(device),
             "wall_time_s": round(float(wall_time_s), 2), "scale": scale}

@@ -134,6 +134,7 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
     n_seeds = seeds if seeds is not None else (3 if scale == "paper" else 1)
     kw = {"root": root} if root is not None else {}
     ctx = RunContext(scale=scale, seeds=tuple(range(n_seeds)), device=device, progress=progress, **kw)
+    commit = lb.git_commit()  # the code that does the work, not whatever HEAD is when it ends
     paths = []
     for n in names:
         if n in FIGURES:
@@ -143,7 +144,7 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
         rows, meta = TABLES[n](ctx)
         prov = lb.provenance(command or f"pbbench run {n} --scale {scale} --seeds {n_seeds} --device {device}",
                              meta["datasets"], {"train": ctx.train_config(0).to_dict(), "scale": scale},
-                             ctx.seeds, device, time.time() - t0, scale, title=meta["title"])
+                             ctx.seeds, device, time.time() - t0, scale, title=meta["title"], commit=commit)
         out_dir = None if root is None else Path(root) / scale
         paths.append(lb.write(n, rows, prov, scale, out_dir))
     return paths
