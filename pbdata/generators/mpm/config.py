@@ -13,26 +13,13 @@ Range fields are ``(low, high)`` pairs; a scene or scoop draws uniformly from th
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping
 from typing import Any
 
+from pbdata.generators._checks import check_in as _in
+from pbdata.generators._checks import check_range as _range
+
 SCALES = ("smoke", "paper", "large")
-
-
-def _in(name: str, value: float, lo: float, hi: float, lo_open: bool = True) -> None:
-    ok = isinstance(value, (int, float)) and math.isfinite(value) and (value > lo if lo_open else value >= lo)
-    if not (ok and value <= hi):
-        raise ValueError(f"{name} must be in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {value!r}")
-
-
-def _range(name: str, pair: tuple[float, float], lo: float, hi: float) -> None:
-    if not (isinstance(pair, tuple) and len(pair) == 2):
-        raise ValueError(f"{name} must be a (low, high) pair, got {pair!r}")
-    _in(f"{name}[0]", pair[0], lo, hi, lo_open=False)
-    _in(f"{name}[1]", pair[1], lo, hi, lo_open=False)
-    if pair[0] > pair[1]:
-        raise ValueError(f"{name} must have low <= high, got {pair!r}")
 
 
 @dataclasses.dataclass(frozen=True)
