@@ -111,7 +111,43 @@ def table2(ctx: RunContext) -> tuple[list[lb.Row], dict]:
                   "title": "Fixed-network memory interventions (paper Table 2)"}
 
 
-TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {"table1": table1, "table2": table2}
+PAPER_TABLE3 = {"Zero memory": (26.84, 26.92), "PileBelief (correct memory)": (21.46, 21.44)}  # mm, gaps 1 / 20
+REVISIT_K = 21  # the first scoop plus up to 20 intervening ones
+
+
+def table3(ctx: RunContext) -> tuple[list[lb.Row], dict]:
+    """Revisit height MAE at gaps 1 and 20: the recursive PileBelief (one raw event plus a masked
+    spatial ConvGRU state) trained on revisit episodes with gaps 1..20; zero vs correct memory on
+    the same validation targets with fixed weights (paper Table 3, App. C.4)."""
+    from pbbench.protocols import interventions as iv
+    from pbdata.dataset import TransitionView
+
+    store = ctx.store("revisit")
+    idx = store.index()
+    val = {g: TransitionView(store, idx.index[(idx["split"] == "val") & (idx["matched_group"] >= 0)
+                                              & (idx["scenario"] == f"revisit:gap{g}")].to_numpy(),
+                             window="all", k=REVISIT_K) for g in (1, 20)}
+    values = {a: {g: [] for g in (1, 20)} for a in PAPER_TABLE3}
+    for seed in ctx.seeds:
+        model = ctx.trained("revisit", "train", seed, window="all", k=REVISIT_K, models=("local", "pilebelief"),
+                            model_configs={"pilebelief": {"recursive": True, "raw_events": 1}})["pilebelief"]
+
+        def compute(model=model):
+            return {f"{arm}|{g}": onestep.evaluate(model, val[g], ctx.device, intervene=fn)["height_mm"]
+                    for arm, fn in (("Zero memory", iv.empty), ("PileBelief (correct memory)", None)) for g in (1, 20)}
+
+        r = ctx.cached("table3", [seed, store.content_hash, ctx.scale], compute)
+        for arm in PAPER_TABLE3:
+            for g in (1, 20):
+                values[arm][g].append(r[f"{arm}|{g}"])
+    rows = [lb.Row(arm, f"height_mm_gap{g}", values[arm][g], PAPER_TABLE3[arm][j])
+            for arm in PAPER_TABLE3 for j, g in enumerate((1, 20))]
+    return rows, {"datasets": {"revisit": store.content_hash},
+                  "title": "Revisit height MAE (mm), zero vs correct memory (paper Table 3)"}
+
+
+TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {"table1": table1, "table2": table2,
+                                                                         "table3": table3}
 FIGURES = ("fig-ambiguity", "fig-terrain")
 NAMES = tuple(TABLES) + FIGURES + ("all",)
 

@@ -64,3 +64,11 @@ def test_figure_commands_write_images(tmp_root, name, stem):
     assert w > 800 and h > 300
     assert (tmp_root / "smoke" / "figures" / f"{stem}.pdf").stat().st_size > 5_000
     assert name in (tmp_root / "smoke" / "figures" / f"{stem}.txt").read_text()
+
+
+def test_table3_smoke_revisit_zero_vs_correct_memory(tmp_root):
+    """table3 reports zero and correct memory at gaps 1 and 20 on the same revisit targets."""
+    (md,) = tables.run("table3", scale="smoke", progress=False, root=tmp_root)
+    rows = {(r["group"], r["metric"]): float(r["ours"]) for r in csv.DictReader(open(md.with_suffix(".csv")))}
+    assert set(rows) == {(a, f"height_mm_gap{g}") for a in tables.PAPER_TABLE3 for g in (1, 20)}
+    assert all(v > 0 for v in rows.values())
