@@ -40,10 +40,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.name not in tables.NAMES:
         print(f"pbbench: error: unknown table {args.name!r}; valid: {', '.join(tables.NAMES)}", file=sys.stderr)
         return 2
-    import sys as _sys
-
-    command = "pbbench " + " ".join(_sys.argv[1:]) if _sys.argv and _sys.argv[0].endswith("pbbench") else \
-        f"pbbench run {args.name} --scale {args.scale}"
+    command = "pbbench " + " ".join(args.argv)  # the exact command, for provenance
     for path in tables.run(args.name, scale=args.scale, seeds=args.seeds, device=args.device,
                            progress=not args.no_progress, command=command):
         print(path)
@@ -68,7 +65,9 @@ def _perf(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = _parser().parse_args(argv)
+    args.argv = argv
     from pbdata.errors import PbdataError
 
     try:

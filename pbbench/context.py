@@ -89,7 +89,6 @@ class RunContext:
     def trained(self, panel: str, split: str, seed: int, window: str = "all", k: int = 3,
                 models: Sequence[str] = ("local", "pilebelief", "convgru", "transformer"), **overrides) -> dict:
         """Models trained on ``panel``/``split`` with ``seed``; loaded from checkpoints when cached."""
-        from pbbench.data import to_torch  # noqa: F401  (torch import kept lazy for pbdata users)
         from pbbench.train import TensorData, load_checkpoint, train_models
         from pbdata.dataset import TransitionView
 
