@@ -96,7 +96,11 @@ class SceneConfig:
     settle_force_tol: float = 0.01
     """Settled when the 0.1 s mean floor force is within this fraction of M g [-] (issue 7: 1 %)."""
     settle_speed_mps: float = 0.05
-    """... and no particle moves faster than this [m/s]."""
+    """... and the settle_speed_quantile of particle speeds is below this [m/s]."""
+    settle_speed_quantile: float = 0.999
+    """Quantile of particle speeds held to settle_speed_mps [-]: a large pile always has a few
+    surface grains still rolling (seen on GPU at paper scale: max 0.14 m/s after 4 s while the
+    floor carried 0.9994 M g), so the strict maximum would never settle."""
 
     def __post_init__(self) -> None:
         _in("task_side_m", self.task_side_m, 1.0, 30.0)
@@ -109,6 +113,7 @@ class SceneConfig:
         _in("settle_max_s", self.settle_max_s, self.settle_min_s, 120.0)
         _in("settle_force_tol", self.settle_force_tol, 0.0, 1.0)
         _in("settle_speed_mps", self.settle_speed_mps, 0.0, 10.0)
+        _in("settle_speed_quantile", self.settle_speed_quantile, 0.0, 1.0, lo_open=False, hi_open=False)
 
 
 @dataclasses.dataclass(frozen=True)

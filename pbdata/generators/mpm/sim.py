@@ -321,7 +321,9 @@ class MpmScene:
         """Step with the bucket parked until the floor carries M g and the pile is at rest.
 
         Raises RuntimeError when the 0.1 s mean floor force is not within settle_force_tol of
-        M g (issue 7: 1 %) with every particle slower than settle_speed_mps by settle_max_s.
+        M g (issue 7: 1 %) with the settle_speed_quantile of particle speeds under
+        settle_speed_mps by settle_max_s. Returns settle_s, floor_force_ratio, speed_mps (that
+        quantile) and max_speed_mps.
         """
         sc = self.cfg.scene
         window = max(1, int(round(0.1 / self.dt)))
@@ -330,21 +332,26 @@ class MpmScene:
         self._alloc_history(max_steps + 1)
         self._set_bucket(self.park, self.park)
         weight_n = self.dynamic_mass_kg * G_MPS2
-        ratio, speed = math.nan, math.nan
+        ratio, speed, top = math.nan, math.nan, math.nan
         for k in range(1, max_steps + 1):
             self._step()
             self._slot += 1
             if k >= max(min_steps, window) and k % window == 0:
                 fz = self._ground[k - window:k].numpy()[:, 2]
                 ratio = float(-fz.mean() / weight_n)
-                speed = float(np.abs(self.velocities()[self.status == DYNAMIC]).max())
+                speeds = np.linalg.norm(self.velocities()[self.status == DYNAMIC], axis=1)
+                speed = float(np.quantile(speeds, sc.settle_speed_quantile))
+                top = float(speeds.max())
                 if abs(ratio - 1.0) <= 0.5 * sc.settle_force_tol and speed <= sc.settle_speed_mps:
-                    return {"settle_s": k * self.dt, "floor_force_ratio": ratio, "max_speed_mps": speed}
+                    return {"settle_s": k * self.dt, "floor_force_ratio": ratio, "speed_mps": speed,
+                            "max_speed_mps": top}
         if abs(ratio - 1.0) <= sc.settle_force_tol and speed <= sc.settle_speed_mps:
-            return {"settle_s": max_steps * self.dt, "floor_force_ratio": ratio, "max_speed_mps": speed}
+            return {"settle_s": max_steps * self.dt, "floor_force_ratio": ratio, "speed_mps": speed,
+                    "max_speed_mps": top}
         raise RuntimeError(
             f"pile did not settle within settle_max_s={sc.settle_max_s} s: floor force / M g = {ratio:.4f} "
-            f"(tolerance {sc.settle_force_tol}), max speed {speed:.3f} m/s (limit {sc.settle_speed_mps})"
+            f"(tolerance {sc.settle_force_tol}), {sc.settle_speed_quantile:.1%} speed quantile {speed:.3f} m/s "
+            f"(limit {sc.settle_speed_mps}), max {top:.3f} m/s"
         )
 
     # ------------------------------------------------------------------- scoop

@@ -113,7 +113,8 @@ def test_tiny_scene_settles_with_floor_force_equal_to_weight(newton_ok):
     scene = build_scene(cfg, cfg.segments[0], scene_seed(0, cfg.segments[0]))
     info = scene.settle()
     assert abs(info["floor_force_ratio"] - 1.0) <= 0.01
-    assert info["max_speed_mps"] <= cfg.scene.settle_speed_mps
+    assert info["speed_mps"] <= cfg.scene.settle_speed_mps
+    assert info["max_speed_mps"] >= info["speed_mps"]
     assert np.all(scene.positions()[:, 2] > -cfg.solver.voxel_m)
 
 
