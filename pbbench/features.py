@@ -13,6 +13,14 @@ Crop channels (paper App. A.1), ``crop_channels(...) -> (B, 5, A, L)``:
 3. depth-weighted sweep: sweep weight * depth / 1.5 m;
 4. along-track progress u / travel, clipped to [0, 1], inside the sweep (0 outside).
 
+Explicit current-view priors of the information ablation (paper App. "Cumulative
+information ablation"), ``prior_channels(...) -> (B, 4, A, L)``:
+
+0-1. height gradient d(h)/du, d(h)/dv [m/m] by central differences over valid neighbours;
+2.   fill: material above the nominal cut path inside the sweep, sweep * max(0, h_rel + depth) / 1.5 m;
+3.   inflow: material above the sweep's mean height outside it, decaying over INFLOW_DECAY_M from
+     the footprint, max(0, h - h_sweep) / 3 m * exp(-d / INFLOW_DECAY_M) (what can slide into the cut).
+
 Action features (App. A.1), ``action_features(action) -> (B, 6)``: heading sin, cos,
 travel / 5 m, depth / 1.2 m, speed / 2.5 m/s, curl / 60 deg.
 
@@ -40,6 +48,9 @@ BUCKET_WIDTH_M = 1.4
 """Lateral width of the rasterised sweep [m] (MiniSlope's bucket cuts 1.35 m)."""
 ANCHOR_RADIUS_M = 0.75
 """Cells within this distance of the entry define the height anchor [m]."""
+INFLOW_DECAY_M = 1.0
+"""Distance over which the inflow prior decays away from the sweep footprint [m]."""
+PRIOR_CHANNEL_COUNT = 4
 ACTION_SCALES = (1.0, 1.0, 5.0, 1.2, 2.5, 60.0)
 """Divisors of [sin, cos, travel_m, depth_m, speed_mps, curl_deg] (App. A.1)."""
 JOINT_SCALES = (1.5, 100.0, 0.5, 0.5)
@@ -94,6 +105,40 @@ def crop_channels(height_m: torch.Tensor, valid: torch.Tensor, action: torch.Ten
     anchor = anchor_height_m(height_m, valid)[:, None, None]  # (B, 1, 1)
     rel = torch.where(valid, (height_m - anchor) / HEIGHT_SCALE_M, torch.zeros_like(height_m))
     return torch.cat([rel[:, None], valid[:, None].float(), sweep_channels(action)], dim=1)
+
+
+def prior_channels(height_m: torch.Tensor, valid: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """(B, 4, A, L) gradient (2), fill and inflow priors (module docstring); 0 where invalid.
+
+    height_m: (B, A, L) absolute height [m]; valid: (B, A, L) bool; action: (B, 8).
+    """
+    anchor = anchor_height_m(height_m, valid)[:, None, None]
+    v = valid.float()
+    h = torch.where(valid, height_m - anchor, torch.zeros_like(height_m))  # (B, A, L) [m]
+
+    def central(x: torch.Tensor, w: torch.Tensor, dim: int, step_m: float) -> torch.Tensor:
+        # zero padding: a neighbour outside the crop counts as invalid
+        pad = (0, 0, 1, 1) if dim == 1 else (1, 1, 0, 0)
+        xp, wp = torch.nn.functional.pad(x, pad), torch.nn.functional.pad(w, pad)
+        fwd, bwd = xp.narrow(dim, 2, x.shape[dim]), xp.narrow(dim, 0, x.shape[dim])
+        wf, wb = wp.narrow(dim, 2, x.shape[dim]) * w, wp.narrow(dim, 0, x.shape[dim]) * w
+        # central where both neighbours are valid, one-sided where one is, 0 where none is
+        return (wf * (fwd - x) + wb * (x - bwd)) / ((wf + wb).clamp_min(1.0) * step_m)
+
+    grad_u = central(h, v, 1, GRID.du_m)
+    grad_v = central(h, v, 2, GRID.dv_m)
+    sweep = sweep_channels(action)[:, 0]  # (B, A, L)
+    depth = action[:, 3][:, None, None]
+    fill = sweep * (h + depth).clamp_min(0) * v / SWEEP_DEPTH_SCALE_M
+    u, vv = crop_uv_m(height_m.device)
+    travel = action[:, 2][:, None, None]
+    du = (u - travel).clamp_min(0) + (-u).clamp_min(0)  # distance to [0, travel] along u
+    dv = (vv.abs() - BUCKET_WIDTH_M / 2).clamp_min(0)
+    dist = torch.sqrt(du**2 + dv**2)  # (B, A, L) distance to the footprint [m]
+    w_sweep = sweep * v
+    h_sweep = (h * w_sweep).sum((1, 2), keepdim=True) / w_sweep.sum((1, 2), keepdim=True).clamp_min(1e-6)
+    inflow = (h - h_sweep).clamp_min(0) / HEIGHT_SCALE_M * torch.exp(-dist / INFLOW_DECAY_M) * v * (sweep < 1)
+    return torch.stack([grad_u, grad_v, fill, inflow], dim=1)
 
 
 def action_features(action: torch.Tensor) -> torch.Tensor:

@@ -146,8 +146,40 @@ def table3(ctx: RunContext) -> tuple[list[lb.Row], dict]:
                   "title": "Revisit height MAE (mm), zero vs correct memory (paper Table 3)"}
 
 
+PAPER_TABLE6 = {  # J, H mm, V m3, F kN (paper Table 6)
+    "height": (0.7074, 70.08, 1.1049, 55.41),
+    "gradient": (0.7064, 69.93, 1.1046, 55.41),
+    "envelope": (0.5386, 43.46, 1.0985, 55.41),
+    "sweep_volume": (0.5356, 43.06, 1.0966, 55.41),
+    "mass_flow": (0.5287, 41.78, 1.0994, 55.41),
+    "history": (0.1491, 10.50, 0.2160, 15.34),
+}
+TABLE6_METRICS = ("J", "height_mm", "V_m3", "F_kn")
+
+
+def table6(ctx: RunContext) -> tuple[list[lb.Row], dict]:
+    """Cumulative information ablation on the ablation panel: six arms of one super-network,
+    disabled inputs zeroed, same initialisation, batch order and 35-epoch budget (App. priors)."""
+    from pbbench.models.ablation import ARM_LABELS, ARMS
+    from pbbench.protocols import ablation
+
+    store = ctx.store("ablation")
+    train, val = ctx.view("ablation", "train", window="recent"), ctx.view("ablation", "val", window="recent")
+    values = {a: {m: [] for m in TABLE6_METRICS} for a in ARMS}
+    for seed in ctx.seeds:
+        cfg = ctx.train_config(seed)
+        r = ctx.cached("table6", [seed, store.content_hash, ctx.scale, cfg.to_dict()],
+                       lambda cfg=cfg: ablation.information_ablation(train, val, cfg))
+        for a in ARMS:
+            for m in TABLE6_METRICS:
+                values[a][m].append(r[a][m])
+    rows = [lb.Row(ARM_LABELS[a], m, values[a][m], PAPER_TABLE6[a][j]) for a in ARMS for j, m in enumerate(TABLE6_METRICS)]
+    return rows, {"datasets": {"ablation": store.content_hash},
+                  "title": "Cumulative deployment-information ablation (paper Table 6)"}
+
+
 TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {"table1": table1, "table2": table2,
-                                                                         "table3": table3}
+                                                                         "table3": table3, "table6": table6}
 FIGURES = ("fig-ambiguity", "fig-terrain")
 NAMES = tuple(TABLES) + FIGURES + ("all",)
 

@@ -72,3 +72,15 @@ def test_table3_smoke_revisit_zero_vs_correct_memory(tmp_root):
     rows = {(r["group"], r["metric"]): float(r["ours"]) for r in csv.DictReader(open(md.with_suffix(".csv")))}
     assert set(rows) == {(a, f"height_mm_gap{g}") for a in tables.PAPER_TABLE3 for g in (1, 20)}
     assert all(v > 0 for v in rows.values())
+
+
+def test_table6_smoke_information_ablation_arms(tmp_root):
+    """table6 trains the six cumulative arms and reports J and the MAEs of each, beside the paper's."""
+    (md,) = tables.run("table6", scale="smoke", progress=False, root=tmp_root)
+    rows = {(r["group"], r["metric"]): r for r in csv.DictReader(open(md.with_suffix(".csv")))}
+    from pbbench.models.ablation import ARM_LABELS
+
+    for arm, label in ARM_LABELS.items():
+        for j, m in enumerate(tables.TABLE6_METRICS):
+            assert float(rows[(label, m)]["ours"]) > 0
+            assert float(rows[(label, m)]["paper"]) == tables.PAPER_TABLE6[arm][j]
