@@ -98,3 +98,95 @@ def _label_crops(axes) -> None:
     for a in axes:  # images are drawn transposed: x along the heading, y to the left
         a.set_xlabel("along-track sample a")
         a.set_ylabel("lateral sample l")
+
+
+# ---- figures of benchmark results, drawn from the leaderboard rows (mean and 95 % interval over seeds)
+
+
+def _by(rows) -> dict[tuple[str, str], dict]:
+    return {(r.group, r.metric): r.summary() for r in rows}
+
+
+def _err(s: dict) -> tuple[float, float]:
+    lo, hi = s["ci95_low"], s["ci95_high"]
+    if lo != lo or hi != hi:  # one seed: no interval
+        return 0.0, 0.0
+    return s["ours"] - lo, hi - s["ours"]
+
+
+def rollout_curves(rows, out: Path, command: str) -> list[Path]:
+    """Fig. 4a: J_1:h against horizon h per model and intervention; right, the height-only control."""
+    plt = _plt()
+    s = _by(rows)
+    arms = list(dict.fromkeys(r.group for r in rows if r.metric.startswith("J_1:")))
+    hs = sorted({int(r.metric.split(":")[1]) for r in rows if r.metric.startswith("J_1:")})
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8), constrained_layout=True, gridspec_kw={"width_ratios": [2.2, 1]})
+    for arm in arms:
+        mean = np.array([s[(arm, f"J_1:{h}")]["ours"] for h in hs])
+        err = np.array([_err(s[(arm, f"J_1:{h}")]) for h in hs]).T
+        style = "--" if "," in arm else "-"
+        ax[0].errorbar(hs, mean, yerr=err, marker="o", ls=style, capsize=3, label=arm)
+    ax[0].set_xlabel("horizon h (steps)")
+    ax[0].set_ylabel("J_1:h (mean over steps 1..h)")
+    ax[0].set_xticks(hs)
+    ax[0].legend(fontsize=8)
+    ax[0].set_title("observation-free rollout")
+    ctrl = [r for r in rows if r.metric == "height_mm_step5"]
+    for i, r in enumerate(ctrl):
+        ax[1].scatter(np.full(len(r.values), i), r.values, color="0.4", zorder=3, s=14)
+        ax[1].bar(i, np.mean(r.values), 0.6, alpha=0.7)
+    ax[1].set_xticks(range(len(ctrl)), [r.group.replace(" (height-only feedback)", "") for r in ctrl])
+    ax[1].set_ylabel("5th-step height MAE [mm]")
+    ax[1].set_title("height-only feedback (dots: seeds)")
+    return _save(fig, out, command)
+
+
+def decision_bars(rows, out: Path, command: str) -> list[Path]:
+    """Fig. 4b-d: regret, Top-1 and pairwise accuracy per model and intervention."""
+    plt = _plt()
+    s = _by(rows)
+    arms = list(dict.fromkeys(r.group for r in rows))
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
+    for a, metric, label in zip(ax, ("regret", "top1", "pairwise"), ("regret (lower is better)", "Top-1 accuracy",
+                                                                     "pairwise accuracy")):
+        mean = [s[(arm, metric)]["ours"] for arm in arms]
+        err = np.array([_err(s[(arm, metric)]) for arm in arms]).T
+        a.bar(range(len(arms)), mean, yerr=err, capsize=3, color=["C0" if "," not in g else "C3" for g in arms])
+        a.set_xticks(range(len(arms)), [g.replace("PileBelief, ", "PB, ") for g in arms], rotation=30, ha="right",
+                     fontsize=8)
+        a.set_title(label)
+    return _save(fig, out, command)
+
+
+def persistence(rows, out: Path, command: str) -> list[Path]:
+    """Fig. 3: (a) memory-structure controls, (b) revisit zero vs correct memory, (c) latest-event-only
+    cache at the ten-interaction endpoint, with the recursive-vs-replay counts in the title."""
+    plt = _plt()
+    s = _by(rows)
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
+    arms = [r.group for r in rows if r.metric == "height_mm" and not r.group.startswith("Revisit")]
+    ax[0].bar(range(len(arms)), [s[(g, "height_mm")]["ours"] for g in arms],
+              yerr=np.array([_err(s[(g, "height_mm")]) for g in arms]).T, capsize=3)
+    ax[0].set_xticks(range(len(arms)), arms, rotation=15, fontsize=8)
+    ax[0].set_ylabel("height MAE [mm]")
+    ax[0].set_title("(a) memory structure")
+    for group, color in (("Revisit: Zero memory", "C3"), ("Revisit: PileBelief (correct memory)", "C0")):
+        gaps = [1, 20]
+        mean = [s[(group, f"height_mm_gap{g}")]["ours"] for g in gaps]
+        err = np.array([_err(s[(group, f"height_mm_gap{g}")]) for g in gaps]).T
+        ax[1].errorbar(gaps, mean, yerr=err, marker="o", capsize=3, color=color, label=group.split(": ")[1])
+    ax[1].set_xticks([1, 20])
+    ax[1].set_xlabel("intervening actions before the revisit")
+    ax[1].set_ylabel("height MAE [mm]")
+    ax[1].legend(fontsize=8)
+    ax[1].set_title("(b) revisit")
+    e = "Ten-interaction endpoint"
+    keys = ("height_mm_full_state", "height_mm_latest_event_only")
+    ax[2].bar([0, 1], [s[(e, k)]["ours"] for k in keys], yerr=np.array([_err(s[(e, k)]) for k in keys]).T, capsize=3,
+              color=["C0", "C3"])
+    ax[2].set_xticks([0, 1], ["recursive state", "latest event only"])
+    ax[2].set_ylabel("endpoint height MAE [mm]")
+    rep = "Recursive vs replay"
+    ax[2].set_title(f"(c) {s[(rep, 'recursive_updates')]['ours']:.0f} vs {s[(rep, 'replay_updates')]['ours']:.0f} "
+                    f"updates; max |diff| {s[(rep, 'max_abs_diff_delta_m')]['ours']:.1e} m", fontsize=9)
+    return _save(fig, out, command)

@@ -11,6 +11,8 @@ from pathlib import Path
 
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
+import numpy as np
+
 from pbbench.protocols import decision, onestep, rollout
 
 MODEL_LABELS = {"local": "Local", "convgru": "ConvGRU", "transformer": "History Transformer",
@@ -178,8 +180,167 @@ def table6(ctx: RunContext) -> tuple[list[lb.Row], dict]:
                   "title": "Cumulative deployment-information ablation (paper Table 6)"}
 
 
-TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {"table1": table1, "table2": table2,
-                                                                         "table3": table3, "table6": table6}
+PAPER_ROLLOUT = {  # J_1:h by horizon h (paper Fig. 4a, App. C.5); None where the paper gives none
+    "Local": {1: 0.1738, 3: 0.3675, 5: 0.9408},
+    "ConvGRU": {5: 0.8891},
+    "History Transformer": {5: 0.8710},
+    "PileBelief": {1: 0.1738, 3: 0.3207, 5: 0.8393},
+    "PileBelief, shifted spatial": {3: 0.3471, 5: 0.9173},
+    "PileBelief, wrong response": {3: 0.3765, 5: 0.9305},
+}
+PAPER_HEIGHT_ONLY = {"Local": 93.56, "PileBelief": 89.52}  # five-step height MAE [mm], height-only control
+ROLLOUT_STEPS = 5
+
+
+def fig_rollout(ctx: RunContext) -> tuple[list[lb.Row], dict]:
+    """Observation-free rollout J_1:h, h = 1..5, on the rollout panel for the four table1 models,
+    PileBelief under shifted spatial evidence and wrong response history (each imagined event
+    edited before it is written), and the height-only feedback control (imagined outcomes not
+    written; five-step height MAE, Local vs PileBelief)."""
+    from pbbench.protocols import interventions as iv
+
+    store = ctx.store("rollout")
+    arms = {label: (name, corrupt) for label, name, corrupt in (
+        ("Local", "local", None), ("ConvGRU", "convgru", None), ("History Transformer", "transformer", None),
+        ("PileBelief", "pilebelief", None), ("PileBelief, shifted spatial", "pilebelief", iv.shifted_event),
+        ("PileBelief, wrong response", "pilebelief", iv.wrong_response_event))}
+    values: dict[str, dict[str, list]] = {}
+    for seed in ctx.seeds:
+        models = ctx.trained("tiles", "train", seed, window="recent")
+
+        def compute(models=models):
+            out = {label: rollout.joint_rollout(models[name], store, ROLLOUT_STEPS, ctx.device, corrupt)
+                   for label, (name, corrupt) in arms.items()}
+            for name in ("local", "pilebelief"):
+                out[f"height-only|{name}"] = rollout.joint_rollout(models[name], store, ROLLOUT_STEPS, ctx.device,
+                                                                   iv.height_only_event)
+            return out
+
+        r = ctx.cached("fig-rollout", [seed, ctx.store("tiles").content_hash, store.content_hash, ctx.scale], compute)
+        for label in arms:
+            for h in range(1, ROLLOUT_STEPS + 1):
+                values.setdefault(label, {}).setdefault(f"J_1:{h}", []).append(r[label]["J_1:h"][h - 1])
+        for name, label in (("local", "Local"), ("pilebelief", "PileBelief")):
+            values.setdefault(f"{label} (height-only feedback)", {}).setdefault("height_mm_step5", []).append(
+                r[f"height-only|{name}"]["height_mm_step"][-1])
+    rows = [lb.Row(label, f"J_1:{h}", values[label][f"J_1:{h}"], PAPER_ROLLOUT[label].get(h))
+            for label in arms for h in range(1, ROLLOUT_STEPS + 1)]
+    rows += [lb.Row(f"{label} (height-only feedback)", "height_mm_step5",
+                    values[f"{label} (height-only feedback)"]["height_mm_step5"], PAPER_HEIGHT_ONLY[label])
+             for label in ("Local", "PileBelief")]
+    return rows, {"datasets": {"tiles": ctx.store("tiles").content_hash, "rollout": store.content_hash},
+                  "title": "Observation-free rollout J_1:h and controls (paper Fig. 4a, App. C.5)",
+                  "figure": ("fig4a_rollout", "rollout_curves")}
+
+
+PAPER_DECISION = {"Local": 0.2757, "ConvGRU": 0.1432, "History Transformer": 0.1346, "PileBelief": 0.0950}
+
+
+def fig_decision(ctx: RunContext) -> tuple[list[lb.Row], dict]:
+    """Offline decision regret, Top-1 and pairwise accuracy of one head per table1 model, and the
+    PileBelief head under shifted spatial evidence and wrong response history on the
+    validation states (head and world model fixed; paper Fig. 4b-d)."""
+    from pbbench.protocols import interventions as iv
+
+    dec = {s: ctx.view("decision", s, window="recent") for s in ("train", "calibration", "val")}
+    values: dict[str, dict[str, list]] = {}
+    for seed in ctx.seeds:
+        models = ctx.trained("tiles", "train", seed, window="recent")
+
+        def compute(models=models, seed=seed):
+            out = {}
+            for label, name in (("Local", "local"), ("ConvGRU", "convgru"), ("History Transformer", "transformer"),
+                                ("PileBelief", "pilebelief")):
+                variants = {"": None}
+                if name == "pilebelief":
+                    variants |= {", shifted spatial": iv.shifted_spatial, ", wrong response": iv.wrong_response}
+                r = decision.regret_variants(models[name], dec["train"], dec["calibration"], dec["val"], seed,
+                                             ctx.device, None if ctx.scale != "smoke" else 3, variants)
+                out |= {label + v: r[v] for v in variants}
+            return out
+
+        r = ctx.cached("fig-decision", [seed, ctx.store("tiles").content_hash, ctx.store("decision").content_hash,
+                                        ctx.scale], compute)
+        for label, m in r.items():
+            for k, v in m.items():
+                values.setdefault(label, {}).setdefault(k, []).append(v)
+    rows = [lb.Row(label, k, values[label][k], PAPER_DECISION.get(label) if k == "regret" else None)
+            for label in values for k in ("regret", "top1", "pairwise")]
+    return rows, {"datasets": {"tiles": ctx.store("tiles").content_hash, "decision": ctx.store("decision").content_hash},
+                  "title": "Offline decision: regret, Top-1, pairwise, with evidence interventions (paper Fig. 4b-d)",
+                  "figure": ("fig4b_decision", "decision_bars")}
+
+
+PAPER_PERSISTENCE = {"Current-only (Local)": 27.46, "Global recurrent": 26.78, "Spatial ConvGRU": 26.00}
+SEQUENTIAL_K = 9  # every earlier scoop of a 10-scoop sequential episode
+
+
+def fig_persistence(ctx: RunContext) -> tuple[list[lb.Row], dict]:
+    """Persistence (paper Fig. 3, App. C.4): (a) current-only, global recurrent and spatial ConvGRU
+    memory in one super-network (recursive PileBelief, one raw event), trained on sequential
+    episodes, height MAE on held-out sequential targets; (b) the revisit study (table3);
+    (c) recursive vs replay on real revisit histories (96 transitions, 12 vs 66 updates) and the
+    latest-event-only cache at the ten-interaction endpoint."""
+    from pbbench.data import to_torch
+    from pbbench.protocols import persistence
+    from pbdata.dataset import TransitionView
+
+    seq, rev = ctx.store("sequential"), ctx.store("revisit")
+    idx = seq.index()
+    val_all = idx.index[idx["split"] == "val"].to_numpy()
+    endpoint = idx.index[(idx["split"] == "val") & (idx["scoop_index"] == idx["scoop_index"].max())].to_numpy()
+    views = {"val": TransitionView(seq, val_all, window="all", k=SEQUENTIAL_K),
+             "end_full": TransitionView(seq, endpoint, window="all", k=SEQUENTIAL_K),
+             "end_latest": TransitionView(seq, endpoint, window="recent", k=1)}
+    ridx = rev.index()
+    long = ridx.index[(ridx["split"] == "val") & (ridx["matched_group"] >= 0)
+                      & (ridx["scenario"] == "revisit:gap20")].to_numpy()[:8]
+    replay_view = TransitionView(rev, long, window="all", k=12)
+    values: dict[str, dict[str, list]] = {}
+    for seed in ctx.seeds:
+        trained = {mem: ctx.trained("sequential", "train", seed, window="all", k=SEQUENTIAL_K,
+                                    models=("local", "pilebelief"),
+                                    model_configs={"pilebelief": {"recursive": True, "raw_events": 1, "memory": mem}})
+                   for mem in ("global", "spatial")}
+
+        def compute(trained=trained):
+            spatial = trained["spatial"]["pilebelief"]
+            out = {"Current-only (Local)": onestep.evaluate(trained["spatial"]["local"], views["val"], ctx.device),
+                   "Global recurrent": onestep.evaluate(trained["global"]["pilebelief"], views["val"], ctx.device),
+                   "Spatial ConvGRU": onestep.evaluate(spatial, views["val"], ctx.device),
+                   "endpoint_full": onestep.evaluate(spatial, views["end_full"], ctx.device),
+                   "endpoint_latest": onestep.evaluate(spatial, views["end_latest"], ctx.device)}
+            out["replay"] = persistence.replay_equivalence(spatial, to_torch(replay_view.batch(
+                np.arange(len(replay_view))), ctx.device))
+            return out
+
+        r = ctx.cached("fig-persistence", [seed, seq.content_hash, rev.content_hash, ctx.scale], compute)
+        for label in PAPER_PERSISTENCE:
+            values.setdefault(label, {}).setdefault("height_mm", []).append(r[label]["height_mm"])
+        ends = values.setdefault("Ten-interaction endpoint", {})
+        ends.setdefault("height_mm_full_state", []).append(r["endpoint_full"]["height_mm"])
+        ends.setdefault("height_mm_latest_event_only", []).append(r["endpoint_latest"]["height_mm"])
+        ends.setdefault("latest_only_increase_mm", []).append(r["endpoint_latest"]["height_mm"]
+                                                            - r["endpoint_full"]["height_mm"])
+        rep = values.setdefault("Recursive vs replay", {})
+        for k in ("transitions", "max_abs_diff_delta_m", "max_abs_diff_outcome", "recursive_updates",
+                  "replay_updates"):
+            rep.setdefault(k, []).append(r["replay"][k])
+    rows = [lb.Row(label, "height_mm", values[label]["height_mm"], PAPER_PERSISTENCE[label]) for label in PAPER_PERSISTENCE]
+    paper_end = {"latest_only_increase_mm": 8.12}
+    rows += [lb.Row("Ten-interaction endpoint", k, v, paper_end.get(k)) for k, v in values["Ten-interaction endpoint"].items()]
+    paper_rep = {"transitions": 96.0, "recursive_updates": 12.0, "replay_updates": 66.0}
+    rows += [lb.Row("Recursive vs replay", k, v, paper_rep.get(k)) for k, v in values["Recursive vs replay"].items()]
+    revisit_rows, _ = table3(ctx)  # (b): the revisit study, from its own cache
+    rows += [lb.Row(f"Revisit: {r.group}", r.metric, r.values, r.paper) for r in revisit_rows]
+    return rows, {"datasets": {"sequential": seq.content_hash, "revisit": rev.content_hash},
+                  "title": "Persistence: memory structure, revisit, recursive state (paper Fig. 3, App. C.4)",
+                  "figure": ("fig3_persistence", "persistence")}
+
+
+TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {
+    "table1": table1, "table2": table2, "table3": table3, "table6": table6,
+    "fig-rollout": fig_rollout, "fig-decision": fig_decision, "fig-persistence": fig_persistence}
 FIGURES = ("fig-ambiguity", "fig-terrain")
 NAMES = tuple(TABLES) + FIGURES + ("all",)
 
@@ -215,4 +376,10 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
                              ctx.seeds, device, time.time() - t0, scale, title=meta["title"], commit=commit)
         out_dir = None if root is None else Path(root) / scale
         paths.append(lb.write(n, rows, prov, scale, out_dir))
+        if "figure" in meta:  # figures drawn from the leaderboard rows just written
+            from pbbench import figures
+
+            stem, draw = meta["figure"]
+            fig_dir = (lb.output_dir(scale) if out_dir is None else out_dir) / "figures"
+            paths += getattr(figures, draw)(rows, fig_dir / stem, prov["command"])
     return paths

@@ -557,13 +557,15 @@ class HistoryModel(WorldModel):
 
 
 def rollout(model: WorldModel, belief: Belief, obs: Obs, actions: list[torch.Tensor],
-            transforms: list[torch.Tensor], local_first: bool = True) -> tuple[list[Prediction], Belief]:
+            transforms: list[torch.Tensor], local_first: bool = True,
+            corrupt: Callable[[Event], Event] | None = None) -> tuple[list[Prediction], Belief]:
     """Observation-free rollout (Sec. 4.4, App. A.4) from a measured belief.
 
     Step 1 reads ``obs``; later steps read the imagined world height at ``transforms[s]``
     (B, 3). With ``local_first`` step 1 uses the local prior and corrections start after
-    the first imagined write (the paper's provenance switch). ``belief`` is not modified.
-    Returns the S predictions and the final imagined belief.
+    the first imagined write (the paper's provenance switch). ``corrupt`` edits each imagined
+    event before it is written (the rollout interventions of Fig. 4a). ``belief`` is not
+    modified. Returns the S predictions and the final imagined belief.
     """
     preds = []
     for s, action in enumerate(actions):
@@ -571,8 +573,13 @@ def rollout(model: WorldModel, belief: Belief, obs: Obs, actions: list[torch.Ten
             obs = render_obs(belief, transforms[s])
         if s == 0 and local_first:
             pred = model.predict(obs, action, model.init_belief(belief.batch_size, track_height=False))
-            belief = model.write(belief, imagined_event(obs, action, pred), imagined=True)
-        else:
+        elif corrupt is None:
             pred, belief = model.imagine(belief, obs, action)
+            preds.append(pred)
+            continue
+        else:
+            pred = model.predict(obs, action, belief)
+        event = imagined_event(obs, action, pred)
+        belief = model.write(belief, corrupt(event) if corrupt is not None else event, imagined=True)
         preds.append(pred)
     return preds, belief

@@ -8,6 +8,7 @@ Memory (per batch row; W = 120 world cells, T = 30 tiles per side, E = 3 raw eve
     responses       (B, 3, 4)     FIFO of the latest completed [V, F, q, R], oldest first
     responses_measured (B, 3, 4)  bool
     state           (B, S, T, T)  recursive variant only: masked spatial ConvGRU state
+                                  ((B, S) GRU state with memory="global")
 
 The read-correct-write loop::
 
@@ -52,6 +53,9 @@ from pbbench.models.base import (
 from pbbench.models.local import LocalOutput, LocalPrior, conv_nhwc
 
 
+MEMORIES = ("spatial", "global")
+
+
 @dataclasses.dataclass(frozen=True)
 class PileBeliefConfig(ModelConfig):
     """PileBelief memory and reader (App. A.2-A.3)."""
@@ -65,13 +69,19 @@ class PileBeliefConfig(ModelConfig):
     width: int = 24
     """Width of the spatial CNN (3 -> 24 -> 24) and the response MLP (12 -> 24 -> 24)."""
     recursive: bool = False
-    """Add the masked spatial ConvGRU state that compresses older events (App. A.2)."""
+    """Add the recurrent state that compresses older events (App. A.2)."""
+    memory: str = "spatial"
+    """Structure of the recurrent state (persistence controls, paper Sec. 5.4 / Fig. 3a):
+    "spatial", a masked ConvGRU on the 1 m tile grid read back at the crop; or "global", a
+    GRU over the event's tile features pooled over its supported tiles, broadcast over the crop."""
     state_channels: int = 8
     """Channels S of the recursive ConvGRU state on the 1 m tile grid."""
     residual: ResidualConfig = dataclasses.field(default_factory=ResidualConfig)
     """Gates and residual bounds of the two correction branches."""
 
     def __post_init__(self) -> None:
+        if self.memory not in MEMORIES:
+            raise ValueError(f"memory must be one of {MEMORIES}, got {self.memory!r}")
         for name, lo, hi in (("raw_events", 1, 64), ("response_events", 1, 64), ("topk_tiles", 1, world.T**2),
                              ("width", 1, 512), ("state_channels", 1, 256)):
             v = getattr(self, name)
@@ -98,7 +108,10 @@ class PileBelief(HistoryModel):
             nn.Sequential(nn.Conv2d(spatial_in, c, 3, padding=1), nn.SiLU(), nn.Conv2d(c, c, 3, padding=1), nn.SiLU())
         )
         self.response_mlp = nn.Sequential(nn.Linear(4 * config.response_events, c), nn.SiLU(), nn.Linear(c, c), nn.SiLU())
-        self.cell = ConvGRUCell(TILE_FEATURES, config.state_channels) if config.recursive else None
+        self.cell = None
+        if config.recursive:
+            self.cell = (ConvGRUCell(TILE_FEATURES, config.state_channels) if config.memory == "spatial"
+                         else nn.GRUCell(TILE_FEATURES, config.state_channels))
         self.recurrent_updates = 0  # ConvGRU updates run (recursive variant), for the replay-cost check
 
     # ---- memory
@@ -114,7 +127,8 @@ class PileBelief(HistoryModel):
             "responses_measured": torch.zeros(B, R, 4, dtype=torch.bool, device=device),
         }
         if cfg.recursive:
-            mem["state"] = torch.zeros(B, cfg.state_channels, T, T, device=device)
+            shape = (B, cfg.state_channels, T, T) if cfg.memory == "spatial" else (B, cfg.state_channels)
+            mem["state"] = torch.zeros(shape, device=device)
         return mem
 
     def _write_memory(self, memory: Mapping[str, torch.Tensor], event: Event,
@@ -135,8 +149,13 @@ class PileBelief(HistoryModel):
         if self.cell is not None:
             x, tile_sup = self._tile_features(dH, count, event)
             h = memory["state"]
-            update = tile_sup & p[:, None, None, None]  # (B, 1, T, T): updates restricted to supported tiles
-            mem["state"] = torch.where(update, self.cell(x, h), h)
+            if self.config.memory == "spatial":
+                update = tile_sup & p[:, None, None, None]  # (B, 1, T, T): updates restricted to supported tiles
+                mem["state"] = torch.where(update, self.cell(x, h), h)
+            else:  # one summary of the event: its tile features averaged over supported tiles
+                n = tile_sup.flatten(1).sum(1, keepdim=True).clamp_min(1)  # (B, 1)
+                pooled = (x * tile_sup).flatten(2).sum(2) / n  # (B, 7)
+                mem["state"] = torch.where((p & tile_sup.flatten(1).any(1))[:, None], self.cell(pooled, h), h)
             self.recurrent_updates += 1
         return mem
 
@@ -186,6 +205,10 @@ class PileBelief(HistoryModel):
         if self.cell is None:
             return self._encode_reads(self.static_reads(obs, belief), obs, action, local)
         q = response_features(belief.memory["responses"], belief.memory["responses_measured"])
-        x = torch.cat([self.evidence(belief, obs.transform) / DELTA_SCALE_M,
-                       world.resample(belief.memory["state"], obs.transform)], 1)
+        state = belief.memory["state"]
+        if self.config.memory == "spatial":
+            state = world.resample(state, obs.transform)  # (B, S, A, L)
+        else:
+            state = state[:, :, None, None].expand(-1, -1, *obs.height_m.shape[1:])  # broadcast over the crop
+        x = torch.cat([self.evidence(belief, obs.transform) / DELTA_SCALE_M, state], 1)
         return self._encode_reads({"evidence": x, "responses": q.flatten(1)}, obs, action, local)

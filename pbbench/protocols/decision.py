@@ -27,10 +27,21 @@ def regret(model, train: TransitionView, calibration: TransitionView, val: Trans
            device: str = "cpu", epochs: int | None = None, intervene=None) -> dict[str, float]:
     """Train, calibrate and evaluate one decision head for ``model``; ``intervene`` corrupts the
     validation evidence only (the head and world model stay fixed)."""
+    return regret_variants(model, train, calibration, val, seed, device, epochs, {"": intervene})[""]
+
+
+def regret_variants(model, train: TransitionView, calibration: TransitionView, val: TransitionView, seed: int,
+                    device: str = "cpu", epochs: int | None = None,
+                    variants: dict | None = None) -> dict[str, dict[str, float]]:
+    """One head trained and calibrated once, evaluated on the validation states under each of
+    ``variants`` ({name: intervention or None}); {name: regret, top1, pairwise}."""
     cfg = DecisionConfig(seed=seed, **({} if epochs is None else {"epochs": epochs}))
     f_tr, o_tr = _features(model, train, device)
     head, _ = train_decision_head(f_tr, o_tr, cfg)
     f_cal, o_cal = _features(model, calibration, device)
     head = calibrate(head, f_cal, o_cal)
-    f_val, o_val = _features(model, val, device, intervene)
-    return evaluate_head(head, f_val, o_val)
+    out = {}
+    for name, fn in (variants or {"": None}).items():
+        f_val, o_val = _features(model, val, device, fn)
+        out[name] = evaluate_head(head, f_val, o_val)
+    return out

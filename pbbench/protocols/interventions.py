@@ -54,3 +54,23 @@ def wrong_response(b: dict) -> dict:
 
 
 Intervention = Callable[[dict], dict]
+
+
+# ---- rollout interventions (Fig. 4a): edits of each imagined event before it is written
+
+
+def shifted_event(e):
+    """The imagined event registered SHIFT_M metres off in world x."""
+    t = e.transform.clone()
+    t[:, 0] += SHIFT_M
+    return e._replace(transform=t)
+
+
+def wrong_response_event(e):
+    """The imagined event carries another episode's predicted responses (batch rolled by one)."""
+    return e._replace(outcome=torch.roll(e.outcome, 1, 0), outcome_measured=torch.roll(e.outcome_measured, 1, 0))
+
+
+def height_only_event(e):
+    """Height-only feedback: the imagined deformation is written, its outcomes are not."""
+    return e._replace(outcome=torch.zeros_like(e.outcome), outcome_measured=torch.zeros_like(e.outcome_measured))

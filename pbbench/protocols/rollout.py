@@ -27,9 +27,11 @@ def episode_steps(store: Store, steps: int = 5) -> list[np.ndarray]:
 
 
 @torch.no_grad()
-def joint_rollout(model, store: Store, steps: int = 5, device: str = "cpu", intervene=None) -> dict:
-    """Per-step J_t and J_1:h for h = 1..steps; ``intervene(step, belief)`` may corrupt the
-    imagined state before steps >= 2 (Fig. 4a controls)."""
+def joint_rollout(model, store: Store, steps: int = 5, device: str = "cpu", corrupt=None) -> dict:
+    """Per-step J_t and J_1:h for h = 1..steps, and per-step height MAE [mm].
+
+    ``corrupt`` edits every imagined event before it is written (``pbbench.protocols.
+    interventions``: shifted evidence, wrong responses, height-only feedback)."""
     model.eval()
     rows = episode_steps(store, steps)
     view = TransitionView(store, np.concatenate(rows), window="none")
@@ -38,7 +40,7 @@ def joint_rollout(model, store: Store, steps: int = 5, device: str = "cpu", inte
     obs = obs_from_batch(batches[0])
     belief = model.init_belief(len(rows[0]), device)
     preds, _ = rollout(model, belief, obs, [b["action"] for b in batches], [b["transform"].float() for b in batches],
-                       local_first=True)
+                       local_first=True, corrupt=corrupt)
     per_step = []
     for pred, b in zip(preds, batches):
         e_h = metrics.height_mae_m(pred.delta_m.cpu().numpy(), b["target_delta_m"].cpu().numpy(),

@@ -84,3 +84,31 @@ def test_table6_smoke_information_ablation_arms(tmp_root):
         for j, m in enumerate(tables.TABLE6_METRICS):
             assert float(rows[(label, m)]["ours"]) > 0
             assert float(rows[(label, m)]["paper"]) == tables.PAPER_TABLE6[arm][j]
+
+
+@pytest.mark.parametrize("name, stem, groups", [
+    ("fig-rollout", "fig4a_rollout", ["Local", "PileBelief, shifted spatial", "PileBelief (height-only feedback)"]),
+    ("fig-decision", "fig4b_decision", ["Local", "PileBelief", "PileBelief, wrong response"]),
+    ("fig-persistence", "fig3_persistence", ["Global recurrent", "Spatial ConvGRU", "Recursive vs replay",
+                                             "Revisit: Zero memory"]),
+])
+def test_result_figures_write_leaderboard_and_images(tmp_root, name, stem, groups):
+    """Each result figure writes its rows (md + csv with provenance) and a PNG/PDF of them."""
+    from PIL import Image
+
+    paths = tables.run(name, scale="smoke", progress=False, root=tmp_root)
+    md = tmp_root / "smoke" / f"{name}.md"
+    assert md in paths
+    rows = {(r["group"], r["metric"]): r for r in csv.DictReader(open(md.with_suffix(".csv")))}
+    assert set(groups) <= {g for g, _ in rows}
+    png = tmp_root / "smoke" / "figures" / f"{stem}.png"
+    assert png in paths and png.stat().st_size > 10_000
+    w, h = Image.open(png).size
+    assert w > 800 and h > 300
+    if name == "fig-persistence":  # carrying the state reproduces replay exactly, at a fraction of the updates
+        assert float(rows[("Recursive vs replay", "max_abs_diff_delta_m")]["ours"]) == 0
+        assert float(rows[("Recursive vs replay", "recursive_updates")]["ours"]) == 12
+        assert float(rows[("Recursive vs replay", "replay_updates")]["ours"]) == 66
+    if name == "fig-rollout":  # step 1 is the local prior for every model (provenance switch)
+        j1 = {g: float(rows[(g, "J_1:1")]["ours"]) for g in ("Local", "PileBelief", "ConvGRU")}
+        assert len(set(j1.values())) == 1

@@ -6,7 +6,8 @@ same bytes. Episodes are continuous segments; the record a protocol scores is a 
 
 Panels (target counts at ``--scale paper``; smoke is tiny, large is 10x paper):
 
-- ``sequential``: 256 training episodes of 10 scoops near one another on a fresh world.
+- ``sequential``: 256 training and 64 validation episodes of 10 scoops near one another on a
+  fresh world (persistence controls, Fig. 3).
 - ``ablation``: 1280 train / 320 val targets in matched groups of 4 (App. C.3).
 - ``tiles``: 640 train / 320 val targets; the validation units come from 8 geometry-position
   clusters (pile kind x approach quadrant) that no training unit uses.
@@ -50,7 +51,7 @@ AMBIGUITY_MIN_DV_M3 = 0.3
 
 # targets per split at --scale paper (the paper's App. B counts); sequential counts episodes
 PAPER_SIZES: dict[str, dict[str, int]] = {
-    "sequential": {"train": 256},
+    "sequential": {"train": 256, "val": 64},
     "ablation": {"train": 1280, "val": 320},
     "tiles": {"train": 640, "val": 320},
     "rollout": {"val": 64},
@@ -59,7 +60,7 @@ PAPER_SIZES: dict[str, dict[str, int]] = {
     "ambiguity": {"val": 1},  # one pair
 }
 SMOKE_SIZES: dict[str, dict[str, int]] = {
-    "sequential": {"train": 4},
+    "sequential": {"train": 4, "val": 2},
     "ablation": {"train": 16, "val": 8},
     "tiles": {"train": 32, "val": 32},
     "rollout": {"val": 4},

@@ -119,32 +119,33 @@ def test_gates_start_closed_and_residuals_are_bounded():
     assert (pred[1] - local.outcome_norm).abs().max() <= 2 * 0.35 + 1e-6
 
 
-def test_recursive_state_equals_full_replay():
+@pytest.mark.parametrize("memory", ["spatial", "global"])
+def test_recursive_state_equals_full_replay(memory):
     """Carrying the recursive state matches replaying every prefix on 96 transitions;
     a 12-step sequence costs 12 recurrent updates instead of 66."""
+    from pbbench.protocols.persistence import replay_equivalence
+
+    model = build_model("pilebelief", config={"recursive": True, "raw_events": 1, "memory": memory}).eval()
+    for p in model.residual_parameters():  # open the gates so the state reaches the prediction
+        torch.nn.init.normal_(p, std=0.3)
+    r = replay_equivalence(model, random_batch(8, k=12, seed=3))  # 8 sequences x 12 steps
+    assert r["transitions"] == 96
+    assert r["max_abs_diff_delta_m"] == 0 and r["max_abs_diff_outcome"] == 0
+    assert (r["recursive_updates"], r["replay_updates"]) == (12, 66)
+
+
+def test_recursive_state_changes_predictions():
+    """The carried state matters: dropping it (a latest-event-only cache) changes the prediction."""
     model = build_model("pilebelief", config={"recursive": True, "raw_events": 1}).eval()
-    b = random_batch(8, k=12, seed=3)  # 8 sequences x 12 steps = 96 transitions
+    for p in model.residual_parameters():
+        torch.nn.init.normal_(p, std=0.3)
+    b = random_batch(4, k=6, seed=5)
     events = events_from_batch(b)
+    obs = Obs(b["height_m"], b["valid"], b["transform"])
     with torch.no_grad():
-        model.recurrent_updates = 0
-        belief, carried = model.init_belief(8, track_height=False), []
-        for ev in events:
-            carried.append(model.predict(Obs(ev.height_m, ev.valid, ev.transform), ev.action, belief))
-            belief = model.write(belief, ev)
-        recursive_updates = model.recurrent_updates
-        model.recurrent_updates = 0
-        replayed = []
-        for t, ev in enumerate(events):
-            prefix = model.init_belief(8, track_height=False)
-            for past in events[:t]:
-                prefix = model.write(prefix, past)
-            replayed.append(model.predict(Obs(ev.height_m, ev.valid, ev.transform), ev.action, prefix))
-        replay_updates = model.recurrent_updates
-    assert sum(p.delta_m.shape[0] for p in carried) == 96
-    for a, b_ in zip(carried, replayed):
-        assert torch.equal(a.delta_m, b_.delta_m) and torch.equal(a.outcome, b_.outcome)
-    assert (recursive_updates, replay_updates) == (12, 66)
-    assert not torch.equal(carried[5].outcome, carried[6].outcome)
+        full = model.predict(obs, b["action"], model.write_events(model.init_belief(4, track_height=False), events))
+        last = model.predict(obs, b["action"], model.write_events(model.init_belief(4, track_height=False), events[-1:]))
+    assert not torch.equal(full.delta_m, last.delta_m)
 
 
 def test_recursive_state_updates_only_supported_tiles():
