@@ -18,6 +18,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--scale", choices=SCALES, default="smoke", help="smoke (minutes on a CPU) | paper | large")
     run.add_argument("--seeds", type=_positive, default=None, help="training seeds (default: 3 at paper scale, 1 at smoke)")
     run.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    run.add_argument("--jobs", type=_positive, default=1,
+                     help="processes that train and evaluate independent (group, seed) tasks in parallel")
     run.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
     perf = sub.add_parser("perf", help="measure throughput; ratios are to ceilings measured in the same run")
@@ -42,7 +44,7 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     command = "pbbench " + " ".join(args.argv)  # the exact command, for provenance
     for path in tables.run(args.name, scale=args.scale, seeds=args.seeds, device=args.device,
-                           progress=not args.no_progress, command=command):
+                           progress=not args.no_progress, command=command, jobs=args.jobs):
         print(path)
     return 0
 

@@ -273,6 +273,10 @@ def fig_decision(ctx: RunContext) -> tuple[list[lb.Row], dict]:
 
 PAPER_PERSISTENCE = {"Current-only (Local)": 27.46, "Global recurrent": 26.78, "Spatial ConvGRU": 26.00}
 SEQUENTIAL_K = 9  # every earlier scoop of a 10-scoop sequential episode
+PERSISTENCE_BUDGET = {"residual_epochs": 12, "rollout_epochs": 4}
+"""Stage-two/three epochs of the persistence controls, the same for both recurrent arms: a quarter
+of table1's 50 + 18, because a recurrent write over nine events trains at 100-370 samples/s on
+one CPU core (2,560 sequential targets); the local prior keeps its 35 epochs."""
 
 
 def fig_persistence(ctx: RunContext) -> tuple[list[lb.Row], dict]:
@@ -300,7 +304,8 @@ def fig_persistence(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     for seed in ctx.seeds:
         trained = {mem: ctx.trained("sequential", "train", seed, window="all", k=SEQUENTIAL_K,
                                     models=("local", "pilebelief"),
-                                    model_configs={"pilebelief": {"recursive": True, "raw_events": 1, "memory": mem}})
+                                    model_configs={"pilebelief": {"recursive": True, "raw_events": 1, "memory": mem}},
+                                    **PERSISTENCE_BUDGET)
                    for mem in ("global", "spatial")}
 
         def compute(trained=trained):
@@ -356,14 +361,56 @@ def figure(name: str, ctx: RunContext, command: str) -> list[Path]:
     return figures.terrain_transition(ctx.store("sequential"), out / "fig5b_terrain_transition", command)
 
 
+# Independent work of `run --jobs`: each group trains its own checkpoints (no two groups share a
+# checkpoint key), in dependency order within the group; the panels each group reads.
+JOB_GROUPS = {
+    "tiles": (("table1", "table2", "fig-rollout", "fig-decision"), ("tiles", "rollout", "decision")),
+    "revisit": (("table3", "fig-persistence"), ("revisit", "sequential")),
+    "ablation": (("table6",), ("ablation",)),
+}
+
+
+def _job(task: tuple) -> tuple[str, int, float]:
+    """Worker of ``run --jobs``: compute (and cache) one group's tables for one seed."""
+    group, seed, scale, device, root = task
+    t0 = time.time()
+    ctx = RunContext(scale=scale, seeds=(seed,), device=device, progress=False, root=root)
+    for n in JOB_GROUPS[group][0]:
+        TABLES[n](ctx)
+    return group, seed, time.time() - t0
+
+
+def _parallel(names: Sequence[str], ctx: RunContext, jobs: int) -> dict:
+    """Fill the result and checkpoint caches of ``names`` with ``jobs`` processes, one task per
+    (group, seed); datasets are generated first, here, since a store has one writer."""
+    import multiprocessing
+
+    groups = [g for g, (members, _) in JOB_GROUPS.items() if set(members) & set(names)]
+    for g in groups:
+        for panel in JOB_GROUPS[g][1]:
+            ctx.store(panel)
+    tasks = [(g, s, ctx.scale, ctx.device, ctx.root) for g in groups for s in ctx.seeds]
+    # spawn: a forked torch process may deadlock in its thread pools
+    with multiprocessing.get_context("spawn").Pool(min(jobs, len(tasks))) as pool:
+        done = pool.map(_job, tasks, chunksize=1)
+    return {f"{g}/seed{s}": round(t, 1) for g, s, t in done}
+
+
 def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str = "cpu", progress: bool = True,
-        command: str | None = None, root: Path | None = None) -> list[Path]:
-    """Run one table (or ``all``) and write its leaderboard; return the written paths."""
+        command: str | None = None, root: Path | None = None, jobs: int = 1) -> list[Path]:
+    """Run one table (or ``all``) and write its leaderboard; return the written paths.
+
+    jobs > 1 trains and evaluates the (group, seed) tasks of ``JOB_GROUPS`` in that many
+    processes first; the tables are then assembled from the caches, and their provenance
+    gives the workers' wall times and the whole invocation's.
+    """
     names: Sequence[str] = tuple(TABLES) + FIGURES if name == "all" else (name,)
     n_seeds = seeds if seeds is not None else (3 if scale == "paper" else 1)
     kw = {"root": root} if root is not None else {}
     ctx = RunContext(scale=scale, seeds=tuple(range(n_seeds)), device=device, progress=progress, **kw)
     commit = lb.git_commit()  # the code that does the work, not whatever HEAD is when it ends
+    t_start = time.time()
+    workers = _parallel(names, ctx, jobs) if jobs > 1 else None
     paths = []
     for n in names:
         if n in FIGURES:
@@ -374,6 +421,10 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
         prov = lb.provenance(command or f"pbbench run {n} --scale {scale} --seeds {n_seeds} --device {device}",
                              meta["datasets"], {"train": ctx.train_config(0).to_dict(), "scale": scale},
                              ctx.seeds, device, time.time() - t0, scale, title=meta["title"], commit=commit)
+        prov["invocation_wall_time_s"] = round(time.time() - t_start, 2)
+        if workers is not None:
+            prov["jobs"] = jobs
+            prov["worker_wall_time_s"] = {k: v for k, v in workers.items() if n in JOB_GROUPS[k.split("/")[0]][0]}
         out_dir = None if root is None else Path(root) / scale
         paths.append(lb.write(n, rows, prov, scale, out_dir))
         if "figure" in meta:  # figures drawn from the leaderboard rows just written

@@ -112,3 +112,13 @@ def test_result_figures_write_leaderboard_and_images(tmp_root, name, stem, group
     if name == "fig-rollout":  # step 1 is the local prior for every model (provenance switch)
         j1 = {g: float(rows[(g, "J_1:1")]["ours"]) for g in ("Local", "PileBelief", "ConvGRU")}
         assert len(set(j1.values())) == 1
+
+
+def test_jobs_give_the_same_results_as_a_serial_run(tmp_path):
+    """--jobs 2 (spawned workers per group and seed) assembles the same numbers as one process."""
+    serial = tables.run("table3", scale="smoke", seeds=2, progress=False, root=tmp_path / "serial")[0]
+    parallel = tables.run("table3", scale="smoke", seeds=2, progress=False, root=tmp_path / "jobs", jobs=2)[0]
+    a = [(r["group"], r["metric"], r["ours"]) for r in csv.DictReader(open(serial.with_suffix(".csv")))]
+    b = [(r["group"], r["metric"], r["ours"]) for r in csv.DictReader(open(parallel.with_suffix(".csv")))]
+    assert a == b
+    assert '"jobs": 2' in parallel.read_text() and '"worker_wall_time_s"' in parallel.read_text()
