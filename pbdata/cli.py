@@ -33,6 +33,11 @@ def _parser() -> argparse.ArgumentParser:
     view.add_argument("--out", help="path of the .rrd recording to write")
     view.add_argument("--spawn", action="store_true",
                       help="open the rerun viewer (needs a display); with --out also writes the file")
+    view.add_argument("--model", metavar="CKPT",
+                      help="world-model checkpoint (pbbench): adds predicted dH and outcomes and the imagined rollout")
+    view.add_argument("--window", choices=("first", "recent", "all"), default="recent",
+                      help="history window the model was trained with (default recent)")
+    view.add_argument("--k", type=int, default=3, help="history budget the model was trained with (default 3)")
 
     gen = sub.add_parser("generate", help="generate transition data into a new store")
     gsub = gen.add_subparsers(dest="generator", required=True, metavar="GENERATOR")
@@ -130,7 +135,9 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "view":
         from pbdata.views import record_episode
 
-        out = record_episode(args.store, args.episode, args.out, spawn=args.spawn)
+        predictor = _predictor(args.model) if args.model else None
+        out = record_episode(args.store, args.episode, args.out, spawn=args.spawn, predictor=predictor,
+                             window=args.window, k=args.k)
         print(f"{out}: episode {args.episode}; open it with `rerun {out}`" if out else f"episode {args.episode}: sent to the viewer")
         return 0
     if args.command == "generate":
@@ -151,6 +158,22 @@ def _run(args: argparse.Namespace) -> int:
         print(f"{args.out}: {store.n_records} records, {store.n_episodes} segments, hash {store.content_hash[:16]}")
         return 0
     raise AssertionError(args.command)  # argparse rejects unknown commands
+
+
+def _predictor(path: str):
+    """The ``pilebelief.predictors`` entry point named "checkpoint" (pbbench), applied to ``path``."""
+    from importlib.metadata import entry_points
+
+    from pbdata.views import ViewError
+
+    found = entry_points(group="pilebelief.predictors", name="checkpoint")
+    if not found:
+        raise ViewError("--model needs the pbbench package: pip install -e . (it declares the "
+                        "pilebelief.predictors entry point)")
+    try:
+        return next(iter(found)).load()(path)
+    except (FileNotFoundError, ValueError) as e:
+        raise ViewError(f"--model: {e}") from None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -225,3 +225,29 @@ def test_spawn_without_display_warns_and_still_writes(store_path, tmp_path, monk
     with pytest.warns(UserWarning, match="cannot open the rerun viewer"):
         out = record_episode(store_path, 1, tmp_path / "e.rrd", spawn=True)
     assert out == tmp_path / "e.rrd" and out.stat().st_size > 0
+
+
+def test_view_model_checkpoint_adds_predictions_through_the_cli(store_path, tmp_path, capsys):
+    """`pbdata view --model CKPT` loads a pbbench checkpoint (entry point) and records its
+    predicted and imagined entities; a missing or foreign checkpoint is a one-line error, exit 1."""
+    pytest.importorskip("rerun")
+    pytest.importorskip("torch")
+    from pbbench.models import build_model
+    from pbbench.train import save_checkpoint
+
+    from pbdata.cli import main
+
+    ckpt = save_checkpoint(tmp_path / "pb" / "model.pt", build_model("pilebelief"))
+    out = tmp_path / "m.rrd"
+    assert main(["view", str(store_path), "--episode", "1", "--model", str(ckpt), "--out", str(out)]) == 0
+    steps, _, entities = read_back(out)
+    assert (ENTITIES | MODEL_ENTITIES) <= entities
+    assert steps.column("scoop").to_pylist() == [1, 2]
+    capsys.readouterr()
+    foreign = tmp_path / "foreign.pt"
+    foreign.write_bytes(b"not a checkpoint")
+    for bad, words in ((tmp_path / "none.pt", "no such checkpoint"), (foreign, "not a pbbench checkpoint")):
+        assert main(["view", str(store_path), "--episode", "1", "--model", str(bad), "--out", str(tmp_path / "x.rrd")]) == 1
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and words in err[0] and str(bad) in err[0]
+    assert not (tmp_path / "x.rrd").exists()
