@@ -20,7 +20,8 @@ from pbbench.stats import bootstrap_ci
 
 REPO = Path(__file__).resolve().parents[1]
 LEADERBOARDS = REPO / "leaderboards"
-RUNS = REPO / "runs"
+RUNS = Path(os.environ.get("PBBENCH_RUNS") or REPO / "runs")
+"""Datasets, checkpoints, cached results and non-paper leaderboards (env PBBENCH_RUNS overrides)."""
 
 
 @dataclasses.dataclass
