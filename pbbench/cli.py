@@ -20,6 +20,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
     run.add_argument("--jobs", type=_positive, default=1,
                      help="processes that train and evaluate independent (group, seed) tasks in parallel")
+    run.add_argument("--mpm-store", metavar="PATH", help="Newton/MPM store of table4/7/8/9 (default data/mpm.zarr at paper scale)")
     run.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
     perf = sub.add_parser("perf", help="measure throughput; ratios are to ceilings measured in the same run")
@@ -44,7 +45,8 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     command = "pbbench " + " ".join(args.argv)  # the exact command, for provenance
     for path in tables.run(args.name, scale=args.scale, seeds=args.seeds, device=args.device,
-                           progress=not args.no_progress, command=command, jobs=args.jobs):
+                           progress=not args.no_progress, command=command, jobs=args.jobs,
+                           mpm_store=args.mpm_store):
         print(path)
     return 0
 

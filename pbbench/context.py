@@ -46,6 +46,8 @@ class RunContext:
     """Show progress bars."""
     epoch_scale: float | None = None
     """Override of the training epoch scale (default: 1 at paper scale, 0.06 at smoke)."""
+    mpm_path: Path | None = None
+    """The Newton/MPM store of the MPM tables (default: ``mpm_default_path``)."""
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
@@ -70,6 +72,24 @@ class RunContext:
                 store = generate.run(plan, path, mode="resume" if path.exists() else "create", progress=self.progress)
             self._stores[panel] = store
         return self._stores[panel]
+
+    def mpm_default_path(self) -> Path:
+        """data/mpm.zarr at paper scale (the GPU collection, docs/mpm.md), else runs/data/<scale>/mpm-seed0.zarr."""
+        from pbbench.leaderboard import REPO
+
+        return REPO / "data" / "mpm.zarr" if self.scale == "paper" else self.root / "data" / self.scale / "mpm-seed0.zarr"
+
+    def mpm_store(self) -> Store:
+        """The MPM store; never generated here (paper scale needs a GPU): a missing one is an error."""
+        if "mpm" not in self._stores:
+            from pbdata.errors import StoreError
+
+            path = Path(self.mpm_path) if self.mpm_path is not None else self.mpm_default_path()
+            if not path.exists():
+                raise StoreError(f"{path}: no MPM store; make one with `pbdata generate mpm --scale {self.scale} "
+                                 f"--out {path}` (paper scale on a GPU, docs/mpm.md) or pass --mpm-store PATH")
+            self._stores["mpm"] = Store.open(path)
+        return self._stores["mpm"]
 
     def records(self, panel: str, split: str, targets_only: bool = True) -> np.ndarray:
         """Record numbers of ``split``; for matched panels only the group targets."""

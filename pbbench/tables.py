@@ -346,6 +346,16 @@ def fig_persistence(ctx: RunContext) -> tuple[list[lb.Row], dict]:
 TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {
     "table1": table1, "table2": table2, "table3": table3, "table6": table6,
     "fig-rollout": fig_rollout, "fig-decision": fig_decision, "fig-persistence": fig_persistence}
+MINISLOPE_NAMES = tuple(TABLES)
+
+
+def _mpm_tables() -> dict:
+    from pbbench.mpm_tables import MPM_TABLES
+
+    return MPM_TABLES
+
+
+TABLES.update(_mpm_tables())  # table4, table7, table8, table9 (Newton/MPM, issue 7)
 FIGURES = ("fig-ambiguity", "fig-terrain")
 NAMES = tuple(TABLES) + FIGURES + ("all",)
 
@@ -390,6 +400,8 @@ def _parallel(names: Sequence[str], ctx: RunContext, jobs: int) -> dict:
         for panel in JOB_GROUPS[g][1]:
             ctx.store(panel)
     tasks = [(g, s, ctx.scale, ctx.device, ctx.root) for g in groups for s in ctx.seeds]
+    if not tasks:  # e.g. the MPM tables: one process
+        return {}
     # spawn: a forked torch process may deadlock in its thread pools
     with multiprocessing.get_context("spawn").Pool(min(jobs, len(tasks))) as pool:
         done = pool.map(_job, tasks, chunksize=1)
@@ -397,17 +409,20 @@ def _parallel(names: Sequence[str], ctx: RunContext, jobs: int) -> dict:
 
 
 def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str = "cpu", progress: bool = True,
-        command: str | None = None, root: Path | None = None, jobs: int = 1) -> list[Path]:
+        command: str | None = None, root: Path | None = None, jobs: int = 1,
+        mpm_store: Path | None = None) -> list[Path]:
     """Run one table (or ``all``) and write its leaderboard; return the written paths.
 
     jobs > 1 trains and evaluates the (group, seed) tasks of ``JOB_GROUPS`` in that many
     processes first; the tables are then assembled from the caches, and their provenance
     gives the workers' wall times and the whole invocation's.
     """
-    names: Sequence[str] = tuple(TABLES) + FIGURES if name == "all" else (name,)
+    # `all` is the MiniSlope set (issue 5); the MPM tables need the GPU collection and run by name
+    names: Sequence[str] = MINISLOPE_NAMES + FIGURES if name == "all" else (name,)
     n_seeds = seeds if seeds is not None else (3 if scale == "paper" else 1)
     kw = {"root": root} if root is not None else {}
-    ctx = RunContext(scale=scale, seeds=tuple(range(n_seeds)), device=device, progress=progress, **kw)
+    ctx = RunContext(scale=scale, seeds=tuple(range(n_seeds)), device=device, progress=progress, mpm_path=mpm_store,
+                     **kw)
     commit = lb.git_commit()  # the code that does the work, not whatever HEAD is when it ends
     t_start = time.time()
     workers = _parallel(names, ctx, jobs) if jobs > 1 else None
@@ -422,6 +437,8 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
                              meta["datasets"], {"train": ctx.train_config(0).to_dict(), "scale": scale},
                              ctx.seeds, device, time.time() - t0, scale, title=meta["title"], commit=commit)
         prov["invocation_wall_time_s"] = round(time.time() - t_start, 2)
+        if "mpm_collection" in meta:
+            prov["mpm_collection"] = meta["mpm_collection"]
         if workers is not None:
             prov["jobs"] = jobs
             prov["worker_wall_time_s"] = {k: v for k, v in workers.items() if n in JOB_GROUPS[k.split("/")[0]][0]}

@@ -43,7 +43,7 @@ from pbbench.protocols.metrics import joint_error
 from pbdata.dataset import TransitionView
 
 CHECKPOINT_FORMAT = "pbbench-checkpoint/1"
-OUTCOME_NORMS = ("train", "joint")
+OUTCOME_NORMS = ("train", "joint", "fixed")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,7 +64,12 @@ class TrainConfig:
     model_configs: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
     """Per-model config overrides, e.g. {"pilebelief": {"recursive": True}}."""
     outcome_norm: str = "train"
-    """Outcome normalisation: "train" (training-split mean/std) or "joint" (J scales c, mean 0)."""
+    """Outcome normalisation: "train" (training-split mean/std), "joint" (J scales c, mean 0) or
+    "fixed" (``outcome_scales``, mean 0; the MPM protocol's MAE scales)."""
+    outcome_scales: tuple[float, float, float, float] = (1.5, 100.0, 0.5, 0.5)
+    """Outcome scales [V m3, F kN, q m3, R m3] of outcome_norm "fixed"."""
+    height_loss_scale_m: float = 0.08
+    """Divisor of the height L1 loss [m] (0.08 m = the J scale; MPM: 0.1 m)."""
     local_epochs: int = 35
     """Stage one epochs (local prior)."""
     local_lr: float = 8e-4
@@ -111,7 +116,10 @@ class TrainConfig:
         for name in ("batch_size", "groups_per_update"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("local_lr", "residual_lr", "rollout_lr", "grad_clip", "epoch_scale", "smooth_l1_beta"):
+        if len(self.outcome_scales) != 4 or not all(c > 0 for c in self.outcome_scales):
+            raise ValueError(f"outcome_scales must be 4 positive scales, got {self.outcome_scales}")
+        for name in ("local_lr", "residual_lr", "rollout_lr", "grad_clip", "epoch_scale", "smooth_l1_beta",
+                     "height_loss_scale_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.weight_decay < 0 or self.matched_weight < 0:
@@ -136,6 +144,8 @@ class TrainConfig:
         d = dict(d)
         if "models" in d:
             d["models"] = tuple(d["models"])
+        if "outcome_scales" in d:
+            d["outcome_scales"] = tuple(d["outcome_scales"])
         return cls(**d)
 
 
@@ -223,9 +233,10 @@ def record_batches(n: int, batch_size: int, rng: np.random.Generator) -> list[np
 # --------------------------------------------------------------------------- losses
 
 
-def _height_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+def _height_l1(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor,
+               scale_m: float = DELTA_SCALE_M) -> torch.Tensor:
     v = valid.to(pred.dtype)
-    return ((pred - target).abs() * v).sum() / v.sum().clamp_min(1) / DELTA_SCALE_M
+    return ((pred - target).abs() * v).sum() / v.sum().clamp_min(1) / scale_m
 
 
 def _outcome_l1(pred: torch.Tensor, target: torch.Tensor, measured: torch.Tensor, beta: float) -> torch.Tensor:
@@ -265,7 +276,7 @@ def loss_terms(delta_m: torch.Tensor, outcome_norm: torch.Tensor, batch: Mapping
     """{'total', 'height', 'outcome', 'matched'} for predictions delta_m (B, A, L), outcome_norm (B, 4)."""
     target = prior.normalise(batch["target_outcome"])
     valid, measured = batch["target_valid"].bool(), batch["target_outcome_measured"].bool()
-    h = _height_l1(delta_m, batch["target_delta_m"], valid)
+    h = _height_l1(delta_m, batch["target_delta_m"], valid, cfg.height_loss_scale_m)
     r = _outcome_l1(outcome_norm, target, measured, cfg.smooth_l1_beta)
     m = matched_loss(delta_m, outcome_norm, batch["target_delta_m"], target, valid, measured,
                      batch["matched_group"], cfg.smooth_l1_beta) if cfg.matched_weight > 0 else h.new_zeros(())
@@ -436,6 +447,8 @@ def train_local(data: TensorData, cfg: TrainConfig) -> tuple[LocalModel, list[di
     model = seeded_model("local", cfg)
     if cfg.outcome_norm == "train":
         model.prior.set_outcome_normalisation(*data.outcome_stats())
+    elif cfg.outcome_norm == "fixed":
+        model.prior.set_outcome_normalisation(torch.zeros(4), torch.tensor(cfg.outcome_scales))
     model.train()
     opt = adamw(model.prior.parameters(), cfg.local_lr, cfg)
     rng = np.random.default_rng(derive_seed(cfg.seed, "local", "batches"))

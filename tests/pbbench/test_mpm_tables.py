@@ -1,0 +1,138 @@
+"""MPM tables end to end on a small schema-valid store, and the paper's recorded checks
+(App. C.2): reloaded checkpoints reproduce predictions; future and out-of-window outcomes change
+no prediction; at the fourth scoop H_first == H_recent, so each checkpoint predicts identically."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+from conftest import HIDDEN, make_record
+
+from pbbench import tables
+from pbbench.data import to_torch
+from pbbench.protocols import mpm
+from pbdata.dataset import TransitionView
+from pbdata.schema import Episode, Record
+from pbdata.store import Store
+
+GROUPS = (1400, 1625, 1850)
+
+
+def _episode(rng, eid, group, source, collection, n=6):
+    recs = []
+    for t in range(1, n + 1):
+        r = make_record(rng, eid, t, source=source, scene_seed=eid, material_group=group)
+        r.values["outcome"] = r.values["outcome"] * np.float32(group / 1400)  # the response depends on the material
+        recs.append(Record({**r.values, "collection": collection}, r.hidden))
+    return Episode(recs)
+
+
+@pytest.fixture(scope="module")
+def mpm_path(tmp_path_factory):
+    rng = np.random.default_rng(0)
+    path = tmp_path_factory.mktemp("mpm") / "mpm.zarr"
+    eps, eid = [], 0
+    for g in GROUPS:
+        for source, wave in (("mpm-10m-a", "initial"), ("mpm-15m", "added")):
+            eps.append(_episode(rng, eid, g, source, wave))
+            eid += 1
+    with Store.create(path, generator="test-mpm", config={"scale": "test"}, hidden_fields=HIDDEN) as s:
+        s.append(eps)
+    return path
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    return tmp_path_factory.mktemp("bench")
+
+
+@pytest.mark.parametrize("name", ["table4", "table7", "table8", "table9"])
+def test_mpm_tables_end_to_end(mpm_path, root, name):
+    (md,) = tables.run(name, scale="smoke", progress=False, root=root, mpm_store=mpm_path)
+    rows = {(r["group"], r["metric"]): r for r in csv.DictReader(open(md.with_suffix(".csv")))}
+    conditions = {"table9": ("Local", "In-view history", "Recent three")}.get(
+        name, ("Local", "Fixed first three", "Recent three"))
+    if name == "table7":
+        conditions = tuple(f"{g} {c}" for g in GROUPS for c in mpm.CONDITIONS) + ("Local - Recent three",)
+    for c in conditions:
+        for m in ("height_mm", "V_l", "F_kn"):
+            assert np.isfinite(float(rows[(c, m)]["ours"])), (c, m)
+    assert '"mpm"' in md.read_text() and '"mpm_collection"' in md.read_text()
+
+
+def test_missing_mpm_store_is_a_one_line_error(tmp_path):
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "pbbench.cli", "run", "table4", "--mpm-store", str(tmp_path / "no.zarr")],
+                       capture_output=True, text=True)
+    assert r.returncode == 1
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no MPM store" in lines[0] and "pbdata generate mpm" in lines[0]
+
+
+@pytest.fixture(scope="module")
+def fold_models(mpm_path, tmp_path_factory):
+    store = Store.open(mpm_path)
+    idx = store.index()
+    train = idx.index[idx["material_group"] != 1400].to_numpy()
+    out = tmp_path_factory.mktemp("ckpt")
+    return store, mpm.train_fold(store, train, seed=0, epoch_scale=0.02, out_dir=out), out
+
+
+def test_reloaded_fold_checkpoints_reproduce_predictions(fold_models):
+    from pbbench.train import load_checkpoint
+
+    store, models, out = fold_models
+    idx = store.index()
+    held = idx.index[(idx["material_group"] == 1400) & mpm.target_mask(idx)].to_numpy()
+    for label, window in mpm.CONDITIONS.items():
+        again, _ = load_checkpoint(out / label.replace(" ", "_") / "seed0" / "model.pt")
+        a = mpm.target_errors(models[label], store, held, window)
+        b = mpm.target_errors(again, store, held, window)
+        assert a.equals(b)
+
+
+def _predict(model, store, records, window):
+    b = to_torch(TransitionView(store, records, window=window, k=mpm.K).batch(np.arange(len(records))))
+    with torch.no_grad():
+        return model.predict_batch(b)
+
+
+def test_fourth_scoop_first_and_recent_windows_coincide(fold_models):
+    store, models, _ = fold_models
+    idx = store.index()
+    fourth = idx.index[idx["scoop_index"] == 4].to_numpy()
+    for label in ("Fixed first three", "Recent three"):
+        a, b = _predict(models[label], store, fourth, "first"), _predict(models[label], store, fourth, "recent")
+        assert torch.equal(a.delta_m, b.delta_m) and torch.equal(a.outcome, b.outcome)
+    fifth = idx.index[idx["scoop_index"] == 5].to_numpy()  # from the fifth scoop on they differ
+    a, b = _predict(models["Recent three"], store, fifth, "first"), _predict(models["Recent three"], store, fifth, "recent")
+    assert not torch.equal(a.outcome, b.outcome)
+
+
+def test_future_and_out_of_window_outcomes_change_no_prediction(fold_models, mpm_path, tmp_path):
+    """Perturb the outcomes of the target itself, later scoops and scoop 1 (outside the recent
+    window of scoop 5): Recent three's predictions at scoop 5 do not move."""
+    store, models, _ = fold_models
+    idx = store.index()
+    target = idx.index[idx["scoop_index"] == 5].to_numpy()
+    before = _predict(models["Recent three"], store, target, "recent")
+    rng = np.random.default_rng(1)
+    eps = []
+    for eid in sorted(idx["episode_id"].unique()):
+        recs = []
+        for r in idx.index[idx["episode_id"] == eid]:
+            values = {f: store.read(f, [r])[0] for f in store.fields}
+            if values["scoop_index"] in (1, 5, 6):
+                values["outcome"] = (values["outcome"] + rng.random(4).astype(np.float32) * 5).astype(np.float32)
+            recs.append(Record(values, {k: store.read_hidden(k, [r])[0] for k in store.hidden_fields}))
+        eps.append(Episode(recs))
+    path = tmp_path / "perturbed.zarr"
+    with Store.create(path, generator="test-mpm", config={"scale": "test"}, hidden_fields=HIDDEN) as s:
+        s.append(eps)
+    after = _predict(models["Recent three"], Store.open(path), target, "recent")
+    assert torch.equal(before.delta_m, after.delta_m) and torch.equal(before.outcome, after.outcome)
