@@ -115,7 +115,7 @@ class RunContext:
         cfg = self.train_config(seed, models=tuple(models), **overrides)
         store = self.store(panel)
         recs = self.records(panel, split)
-        key = key_of(store.content_hash, recs.tolist(), window, k, cfg.to_dict())
+        key = key_of(store.content_hash, recs.tolist(), window, k, cfg.key_dict())
         base = self.root / self.scale / "ckpt" / key
         paths = {m: base / m / f"seed{seed}" / "model.pt" for m in models}
         if all(p.exists() for p in paths.values()):

@@ -170,7 +170,7 @@ def table6(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     values = {a: {m: [] for m in TABLE6_METRICS} for a in ARMS}
     for seed in ctx.seeds:
         cfg = ctx.train_config(seed)
-        r = ctx.cached("table6", [seed, store.content_hash, ctx.scale, cfg.to_dict()],
+        r = ctx.cached("table6", [seed, store.content_hash, ctx.scale, cfg.key_dict()],
                        lambda cfg=cfg: ablation.information_ablation(train, val, cfg))
         for a in ARMS:
             for m in TABLE6_METRICS:

@@ -136,6 +136,16 @@ class TrainConfig:
         d["model_configs"] = {k: dict(v) for k, v in self.model_configs.items()}
         return d
 
+    def key_dict(self) -> dict[str, Any]:
+        """``to_dict`` for cache keys: fields added after results were first cached are left
+        out while they hold their defaults (the computation is then the one those results
+        made), so growing the config does not invalidate finished checkpoints and results."""
+        d = self.to_dict()
+        for name in KEY_OPTIONAL_FIELDS:
+            if d[name] == _DEFAULTS[name]:
+                del d[name]
+        return d
+
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
         unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
@@ -147,6 +157,10 @@ class TrainConfig:
         if "outcome_scales" in d:
             d["outcome_scales"] = tuple(d["outcome_scales"])
         return cls(**d)
+
+
+KEY_OPTIONAL_FIELDS = ("outcome_scales", "height_loss_scale_m")  # added with the MPM protocol (issue 7)
+_DEFAULTS = {f: TrainConfig().to_dict()[f] for f in KEY_OPTIONAL_FIELDS}
 
 
 # --------------------------------------------------------------------------- seeds
