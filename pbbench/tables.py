@@ -373,9 +373,9 @@ def figure(name: str, ctx: RunContext, command: str) -> list[Path]:
 
 # Independent work of `run --jobs`: each group trains its own checkpoints (no two groups share a
 # checkpoint key), in dependency order within the group; the panels each group reads.
-JOB_GROUPS = {
-    "tiles": (("table1", "table2", "fig-rollout", "fig-decision"), ("tiles", "rollout", "decision")),
+JOB_GROUPS = {  # longest first, so the last task is a short one
     "revisit": (("table3", "fig-persistence"), ("revisit", "sequential")),
+    "tiles": (("table1", "table2", "fig-rollout", "fig-decision"), ("tiles", "rollout", "decision")),
     "ablation": (("table6",), ("ablation",)),
 }
 
@@ -399,7 +399,7 @@ def _parallel(names: Sequence[str], ctx: RunContext, jobs: int) -> dict:
     for g in groups:
         for panel in JOB_GROUPS[g][1]:
             ctx.store(panel)
-    tasks = [(g, s, ctx.scale, ctx.device, ctx.root) for g in groups for s in ctx.seeds]
+    tasks = [(g, s, ctx.scale, ctx.device, ctx.root) for g in groups for s in ctx.seeds]  # group-major: longest first
     if not tasks:  # e.g. the MPM tables: one process
         return {}
     # spawn: a forked torch process may deadlock in its thread pools
