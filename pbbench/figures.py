@@ -190,3 +190,24 @@ def persistence(rows, out: Path, command: str) -> list[Path]:
     ax[2].set_title(f"(c) {s[(rep, 'recursive_updates')]['ours']:.0f} vs {s[(rep, 'replay_updates')]['ours']:.0f} "
                     f"updates; max |diff| {s[(rep, 'max_abs_diff_delta_m')]['ours']:.1e} m", fontsize=9)
     return _save(fig, out, command)
+
+
+def mpm_material_bars(rows, out: Path, command: str) -> list[Path]:
+    """MPM per held-out material (table7): height, bucket and force errors of Local, Fixed first
+    three and Recent three, bars with 95 % intervals over seeds."""
+    plt = _plt()
+    s = _by(rows)
+    conditions = ("Local", "Fixed first three", "Recent three")
+    groups = sorted({r.group.split(" ", 1)[0] for r in rows if r.group.split(" ", 1)[0].isdigit()}, key=int)
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8), constrained_layout=True)
+    x = np.arange(len(groups))
+    for a, metric, label in zip(ax, ("height_mm", "V_l", "F_kn"), ("height MAE [mm]", "bucket MAE [L]", "force MAE [kN]")):
+        for j, c in enumerate(conditions):
+            keys = [(f"{g} {c}", metric) for g in groups]
+            a.bar(x + (j - 1) * 0.27, [s[k]["ours"] for k in keys], 0.27, yerr=np.array([_err(s[k]) for k in keys]).T,
+                  capsize=2, label=c)
+        a.set_xticks(x, groups)
+        a.set_xlabel("held-out material group [kg/m3]")
+        a.set_ylabel(label)
+    ax[0].legend(fontsize=8)
+    return _save(fig, out, command)

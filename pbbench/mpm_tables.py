@@ -126,7 +126,8 @@ def table7(ctx: RunContext) -> tuple[list[lb.Row], dict]:
             diffs = np.mean([mpm.per_material(e[e["condition"] == a], m).to_numpy()
                              - mpm.per_material(e[e["condition"] == b], m).to_numpy() for e in errors.values()], 0)
             rows.append(lb.Row(f"{a} - {b}", m, list(diffs), PAPER_DIFFS.get((f"{a} - {b}", m))))
-    return rows, _meta(ctx, "Newton/MPM errors by held-out material group (paper Table 7)")
+    meta = _meta(ctx, "Newton/MPM errors by held-out material group (paper Table 7)")
+    return rows, meta | {"figure": ("fig_mpm_materials", "mpm_material_bars")}
 
 
 def table8(ctx: RunContext) -> tuple[list[lb.Row], dict]:

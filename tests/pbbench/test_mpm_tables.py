@@ -61,6 +61,12 @@ def test_mpm_tables_end_to_end(mpm_path, root, name):
         for m in ("height_mm", "V_l", "F_kn"):
             assert np.isfinite(float(rows[(c, m)]["ours"])), (c, m)
     assert '"mpm"' in md.read_text() and '"mpm_collection"' in md.read_text()
+    if name == "table7":  # the per-material bars (issue 6) come with it
+        from PIL import Image
+
+        png = root / "smoke" / "figures" / "fig_mpm_materials.png"
+        assert png.stat().st_size > 10_000 and Image.open(png).size[0] > 800
+        assert "table7" in (root / "smoke" / "figures" / "fig_mpm_materials.txt").read_text()
 
 
 def test_missing_mpm_store_is_a_one_line_error(tmp_path):
