@@ -51,7 +51,7 @@ def root(tmp_path_factory):
 
 @pytest.mark.parametrize("name", ["table4", "table7", "table8", "table9"])
 def test_mpm_tables_end_to_end(mpm_path, root, name):
-    (md,) = tables.run(name, scale="smoke", progress=False, root=root, mpm_store=mpm_path)
+    md = tables.run(name, scale="smoke", progress=False, root=root, mpm_store=mpm_path)[0]
     rows = {(r["group"], r["metric"]): r for r in csv.DictReader(open(md.with_suffix(".csv")))}
     conditions = {"table9": ("Local", "In-view history", "Recent three")}.get(
         name, ("Local", "Fixed first three", "Recent three"))
