@@ -31,13 +31,12 @@ from torch import nn
 
 from pbbench.features import (
     DELTA_SCALE_M,
-    JOINT_SCALES,
     action_features,
     crop_channels,
     prior_channels,
 )
-from pbbench.models.base import channels_last, obs_from_batch
-from pbbench.models.local import conv_nhwc, pool_features
+from pbbench.models.base import obs_from_batch
+from pbbench.models.local import PriorNet, conv_nhwc, pool_features
 
 ARMS = ("height", "gradient", "envelope", "sweep_volume", "mass_flow", "history")
 ARM_LABELS = {"height": "Height", "gradient": "+ gradient", "envelope": "+ action envelope",
@@ -80,7 +79,7 @@ def inputs(batch: Mapping[str, torch.Tensor], reader) -> tuple[torch.Tensor, tor
     return maps.permute(0, 2, 3, 1).contiguous(), vec
 
 
-class InfoAblationNet(nn.Module):
+class InfoAblationNet(PriorNet):
     """``forward(maps, vector) -> (delta_m (B, A, L), outcome_norm (B, 4))`` with arm masking."""
 
     def __init__(self, arm: str, width: int = 24):
@@ -89,27 +88,7 @@ class InfoAblationNet(nn.Module):
         maps, vec = arm_masks(arm)
         self.register_buffer("map_mask", maps)
         self.register_buffer("vector_mask", vec)
-        c = width
-        self.cnn = channels_last(nn.Sequential(
-            nn.Conv2d(MAP_CHANNELS, c, 3, padding=1), nn.SiLU(),
-            nn.Conv2d(c, c, 3, padding=1), nn.SiLU(),
-            nn.Conv2d(c, c, 3, padding=1),
-        ))  # fmt: skip
-        self.vector_mlp = nn.Sequential(nn.Linear(VECTOR_FEATURES, c), nn.SiLU(), nn.Linear(c, c))
-        self.delta_head = channels_last(nn.Conv2d(c, 1, 3, padding=1))
-        self.outcome_head = nn.Sequential(nn.Linear(2 * c, c), nn.SiLU(), nn.Linear(c, 4))
-        self.register_buffer("outcome_mean", torch.zeros(4))
-        self.register_buffer("outcome_scale", torch.tensor(JOINT_SCALES))
-
-    def set_outcome_normalisation(self, mean: torch.Tensor, scale: torch.Tensor) -> None:
-        self.outcome_mean.copy_(torch.as_tensor(mean, dtype=torch.float32))
-        self.outcome_scale.copy_(torch.as_tensor(scale, dtype=torch.float32).clamp_min(1e-6))
-
-    def normalise(self, outcome: torch.Tensor) -> torch.Tensor:
-        return (outcome - self.outcome_mean) / self.outcome_scale
-
-    def denormalise(self, outcome_norm: torch.Tensor) -> torch.Tensor:
-        return self.outcome_mean + self.outcome_scale * outcome_norm
+        self._build(MAP_CHANNELS, VECTOR_FEATURES, width, "vector_mlp")
 
     def forward(self, maps: torch.Tensor, vector: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = maps * self.map_mask  # disabled channels zeroed

@@ -76,27 +76,24 @@ def conv_nhwc(conv: nn.Module, x: torch.Tensor) -> torch.Tensor:
     return conv(x.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
 
 
-class LocalPrior(nn.Module):
-    """Current-observation prior: ``forward(obs, action) -> LocalOutput``."""
+class PriorNet(nn.Module):
+    """The local prior's layers and outcome normalisation, shared with the information-ablation
+    super-network (``pbbench.models.ablation``): CNN in -> c -> c -> c, vector MLP -> c -> c,
+    a 3x3 conv dH head, a pooled outcome head, and buffers ``outcome_mean``/``outcome_scale``."""
 
-    def __init__(self, config: LocalConfig | None = None):
-        super().__init__()
-        self.config = config or LocalConfig()
-        c = self.config.width
+    def _build(self, in_channels: int, vector_features: int, c: int, mlp_name: str) -> None:
+        """Create the layers, the vector MLP as ``mlp_name`` (creation and registration order
+        are those of the original prior, so seeded initialisation is unchanged)."""
         self.cnn = channels_last(nn.Sequential(
-            nn.Conv2d(CHANNEL_COUNT, c, 3, padding=1), nn.SiLU(),
+            nn.Conv2d(in_channels, c, 3, padding=1), nn.SiLU(),
             nn.Conv2d(c, c, 3, padding=1), nn.SiLU(),
             nn.Conv2d(c, c, 3, padding=1),
         ))  # fmt: skip
-        self.action_mlp = nn.Sequential(nn.Linear(ACTION_FEATURE_COUNT, c), nn.SiLU(), nn.Linear(c, c))
+        setattr(self, mlp_name, nn.Sequential(nn.Linear(vector_features, c), nn.SiLU(), nn.Linear(c, c)))
         self.delta_head = channels_last(nn.Conv2d(c, 1, 3, padding=1))
         self.outcome_head = nn.Sequential(nn.Linear(2 * c, c), nn.SiLU(), nn.Linear(c, 4))
         self.register_buffer("outcome_mean", torch.zeros(4))
         self.register_buffer("outcome_scale", torch.tensor(JOINT_SCALES))
-
-    @property
-    def feature_channels(self) -> int:
-        return self.config.width
 
     def set_outcome_normalisation(self, mean: torch.Tensor, scale: torch.Tensor) -> None:
         """Set outcome mean (4,) and scale (4,) in physical units (training-split stats)."""
@@ -110,6 +107,19 @@ class LocalPrior(nn.Module):
     def denormalise(self, outcome_norm: torch.Tensor) -> torch.Tensor:
         """Normalised outcomes (..., 4) -> physical units [m3, kN, m3, m3]."""
         return self.outcome_mean + self.outcome_scale * outcome_norm
+
+
+class LocalPrior(PriorNet):
+    """Current-observation prior: ``forward(obs, action) -> LocalOutput``."""
+
+    def __init__(self, config: LocalConfig | None = None):
+        super().__init__()
+        self.config = config or LocalConfig()
+        self._build(CHANNEL_COUNT, ACTION_FEATURE_COUNT, self.config.width, "action_mlp")
+
+    @property
+    def feature_channels(self) -> int:
+        return self.config.width
 
     def forward(self, obs: Obs, action: torch.Tensor) -> LocalOutput:
         x = crop_channels(obs.height_m, obs.valid, action).permute(0, 2, 3, 1).contiguous()  # (B, A, L, 5)
