@@ -73,6 +73,11 @@ class RunContext:
             self._stores[panel] = store
         return self._stores[panel]
 
+    @property
+    def decision_epochs(self) -> int | None:
+        """Decision-head epochs: the head's default budget, 3 at smoke scale."""
+        return 3 if self.scale == "smoke" else None
+
     def mpm_default_path(self) -> Path:
         """data/mpm.zarr at paper scale (the GPU collection, docs/mpm.md), else runs/data/<scale>/mpm-seed0.zarr."""
         from pbbench.leaderboard import REPO

@@ -50,7 +50,6 @@ ANCHOR_RADIUS_M = 0.75
 """Cells within this distance of the entry define the height anchor [m]."""
 INFLOW_DECAY_M = 1.0
 """Distance over which the inflow prior decays away from the sweep footprint [m]."""
-PRIOR_CHANNEL_COUNT = 4
 ACTION_SCALES = (1.0, 1.0, 5.0, 1.2, 2.5, 60.0)
 """Divisors of [sin, cos, travel_m, depth_m, speed_mps, curl_deg] (App. A.1)."""
 JOINT_SCALES = (1.5, 100.0, 0.5, 0.5)

@@ -109,7 +109,7 @@ def _by(rows) -> dict[tuple[str, str], dict]:
 
 def _err(s: dict) -> tuple[float, float]:
     lo, hi = s["ci95_low"], s["ci95_high"]
-    if lo != lo or hi != hi:  # one seed: no interval
+    if np.isnan(lo) or np.isnan(hi):  # one seed: no interval
         return 0.0, 0.0
     return s["ours"] - lo, hi - s["ours"]
 

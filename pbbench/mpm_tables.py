@@ -14,8 +14,9 @@ import numpy as np
 import pandas as pd
 
 from pbbench import leaderboard as lb
-from pbbench.context import RunContext
+from pbbench.context import RunContext, key_of
 from pbbench.protocols import mpm
+from pbdata.errors import StoreError
 
 METRICS = ("height_mm", "V_l", "F_kn")
 PAPER_TABLE4 = {"Local": (18.721, 35.808, 3.804), "Fixed first three": (15.228, 47.602, 4.064),
@@ -53,32 +54,24 @@ def fold_errors(ctx: RunContext) -> dict[int, pd.DataFrame]:
             if len(held) == 0:  # a group without a fifth scoop is not eligible (paper: six of seven)
                 continue
 
-            def compute(fold=fold, held=held, seed=seed):
-                key = [store.content_hash, fold.held_out, seed, scale, mpm.MPM_TRAIN, mpm.MPM_MODEL]
+            key = [store.content_hash, fold.held_out, seed, ctx.scale, scale, mpm.MPM_TRAIN, mpm.MPM_MODEL]
+
+            def compute(fold=fold, held=held, seed=seed, key=key):
                 models = mpm.train_fold(store, fold.train, seed, ctx.device, scale,
-                                        ctx.root / ctx.scale / "ckpt" / "mpm" / lb_key(key) / f"fold{fold.held_out}")
-                parts = []
-                for label, window in mpm.CONDITIONS.items():
-                    e = mpm.target_errors(models[label], store, held, window, ctx.device)
-                    parts.append(e.assign(condition=label))
-                e = mpm.target_errors(models["Recent three"], store, held, "recent", ctx.device, intervene=mpm.in_view)
-                parts.append(e.assign(condition="In-view history"))
+                                        ctx.root / ctx.scale / "ckpt" / "mpm" / key_of(*key) / f"fold{fold.held_out}")
+                parts = [mpm.target_errors(models[label], store, held, window, ctx.device, index=idx).assign(condition=label)
+                         for label, window in mpm.CONDITIONS.items()]
+                parts.append(mpm.target_errors(models["Recent three"], store, held, "recent", ctx.device,
+                                               intervene=mpm.in_view, index=idx).assign(condition="In-view history"))
                 return pd.concat(parts, ignore_index=True).to_dict(orient="list")
 
-            r = ctx.cached("mpm-fold", [store.content_hash, fold.held_out, seed, ctx.scale, scale, mpm.MPM_TRAIN,
-                                        mpm.MPM_MODEL], compute)
+            r = ctx.cached("mpm-fold", key, compute)
             frames.append(pd.DataFrame(r))
         if not frames:
-            raise ValueError(f"{store.path}: no valid target from scoop {mpm.FIRST_TARGET_SCOOP} on; the MPM tables "
+            raise StoreError(f"{store.path}: no valid target from scoop {mpm.FIRST_TARGET_SCOOP} on; the MPM tables "
                              "need segments of at least five scoops (the paper collection)")
         out[seed] = pd.concat(frames, ignore_index=True)
     return out
-
-
-def lb_key(parts) -> str:
-    from pbbench.context import key_of
-
-    return key_of(*parts)
 
 
 def _rows(errors: dict[int, pd.DataFrame], conditions, paper: dict, subset=None) -> list[lb.Row]:
@@ -98,6 +91,8 @@ def _rows(errors: dict[int, pd.DataFrame], conditions, paper: dict, subset=None)
 def _meta(ctx: RunContext, title: str) -> dict:
     store = ctx.mpm_store()
     return {"datasets": {"mpm": store.content_hash}, "title": title,
+            "config": {"train": mpm.MPM_TRAIN, "model": mpm.MPM_MODEL, "scale": ctx.scale,
+                       "epoch_scale": ctx.train_config(0).epoch_scale},
             "mpm_collection": {"path": str(store.path), "generator": store.meta.get("generator"),
                                "scale": store.config.get("scale")}}
 

@@ -9,10 +9,11 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from pbbench import leaderboard as lb
-from pbbench.context import RunContext
 import numpy as np
 
+from pbbench import leaderboard as lb
+from pbbench.context import RunContext
+from pbbench.mpm_tables import MPM_TABLES
 from pbbench.protocols import decision, onestep, rollout
 
 MODEL_LABELS = {"local": "Local", "convgru": "ConvGRU", "transformer": "History Transformer",
@@ -41,7 +42,7 @@ def table1(ctx: RunContext) -> tuple[list[lb.Row], dict]:
                 one = onestep.evaluate(m, val, ctx.device)
                 roll = rollout.joint_rollout(m, ctx.store("rollout"), device=ctx.device)
                 dsc = decision.regret(m, dec["train"], dec["calibration"], dec["val"], seed, ctx.device,
-                                      epochs=None if ctx.scale != "smoke" else 3)
+                                      epochs=ctx.decision_epochs)
                 return {"J1": one["J"], "J1:5": roll["J_1:h"][-1], **dsc}
 
             r = ctx.cached("table1", [name, seed, ctx.store("tiles").content_hash, ctx.store("rollout").content_hash,
@@ -255,7 +256,7 @@ def fig_decision(ctx: RunContext) -> tuple[list[lb.Row], dict]:
                 if name == "pilebelief":
                     variants |= {", shifted spatial": iv.shifted_spatial, ", wrong response": iv.wrong_response}
                 r = decision.regret_variants(models[name], dec["train"], dec["calibration"], dec["val"], seed,
-                                             ctx.device, None if ctx.scale != "smoke" else 3, variants)
+                                             ctx.device, ctx.decision_epochs, variants)
                 out |= {label + v: r[v] for v in variants}
             return out
 
@@ -347,15 +348,7 @@ TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {
     "table1": table1, "table2": table2, "table3": table3, "table6": table6,
     "fig-rollout": fig_rollout, "fig-decision": fig_decision, "fig-persistence": fig_persistence}
 MINISLOPE_NAMES = tuple(TABLES)
-
-
-def _mpm_tables() -> dict:
-    from pbbench.mpm_tables import MPM_TABLES
-
-    return MPM_TABLES
-
-
-TABLES.update(_mpm_tables())  # table4, table7, table8, table9 (Newton/MPM, issue 7)
+TABLES.update(MPM_TABLES)  # table4, table7, table8, table9 (Newton/MPM, issue 7)
 FIGURES = ("fig-ambiguity", "fig-terrain")
 NAMES = tuple(TABLES) + FIGURES + ("all",)
 
@@ -434,7 +427,7 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
         t0 = time.time()
         rows, meta = TABLES[n](ctx)
         prov = lb.provenance(command or f"pbbench run {n} --scale {scale} --seeds {n_seeds} --device {device}",
-                             meta["datasets"], {"train": ctx.train_config(0).to_dict(), "scale": scale},
+                             meta["datasets"], meta.get("config", {"train": ctx.train_config(0).to_dict(), "scale": scale}),
                              ctx.seeds, device, time.time() - t0, scale, title=meta["title"], commit=commit)
         prov["invocation_wall_time_s"] = round(time.time() - t_start, 2)
         if "mpm_collection" in meta:

@@ -571,14 +571,9 @@ def rollout(model: WorldModel, belief: Belief, obs: Obs, actions: list[torch.Ten
     for s, action in enumerate(actions):
         if s > 0:
             obs = render_obs(belief, transforms[s])
-        if s == 0 and local_first:
-            pred = model.predict(obs, action, model.init_belief(belief.batch_size, track_height=False))
-        elif corrupt is None:
-            pred, belief = model.imagine(belief, obs, action)
-            preds.append(pred)
-            continue
-        else:
-            pred = model.predict(obs, action, belief)
+        empty = s == 0 and local_first  # step 1 from the local prior: read an empty history
+        read = model.init_belief(belief.batch_size, track_height=False) if empty else belief
+        pred = model.predict(obs, action, read)  # then write as ``imagine`` does, optionally corrupted
         event = imagined_event(obs, action, pred)
         belief = model.write(belief, corrupt(event) if corrupt is not None else event, imagined=True)
         preds.append(pred)

@@ -53,7 +53,7 @@ def train_arm(arm: str, data: dict[str, torch.Tensor], cfg) -> InfoAblationNet:
     for _ in range(cfg.epochs("local")):
         for b in record_batches(len(data["maps"]), cfg.batch_size, rng):
             idx = torch.as_tensor(b, device=cfg.device)
-            batch = {k: v[idx] for k, v in data.items()} | {"matched_group": torch.full((len(b),), -1, device=cfg.device)}
+            batch = {k: v[idx] for k, v in data.items()}
             delta, outcome_norm = net(batch["maps"], batch["vector"])
             loss = loss_terms(delta, outcome_norm, batch, net, no_match)["total"]
             opt.zero_grad(set_to_none=True)

@@ -136,8 +136,10 @@ def train_fold(store, train_records: np.ndarray, seed: int, device: str = "cpu",
 
 @torch.no_grad()
 def target_errors(model, store, records: np.ndarray, window: str, device: str = "cpu",
-                  intervene=None) -> pd.DataFrame:
-    """Per-target errors with GROUP_COLUMNS: height_mm (valid-cell MAE), V_l, F_kn."""
+                  intervene=None, index: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Per-target errors with GROUP_COLUMNS: height_mm (valid-cell MAE), V_l, F_kn.
+
+    index: ``store.index()`` when the caller has it (saves re-reading the store)."""
     from pbbench.data import to_torch
     from pbdata.dataset import TransitionView
 
@@ -157,5 +159,6 @@ def target_errors(model, store, records: np.ndarray, window: str, device: str = 
                                   "V_l": 1000 * np.abs(o[:, 0] - b["target_outcome"][:, 0]),
                                   "F_kn": np.abs(o[:, 1] - b["target_outcome"][:, 1])}))
     out = pd.concat(rows, ignore_index=True)
-    idx = store.index().loc[out["record"].to_numpy(), list(GROUP_COLUMNS) + ["collection"]].reset_index(drop=True)
+    index = store.index() if index is None else index
+    idx = index.loc[out["record"].to_numpy(), list(GROUP_COLUMNS) + ["collection"]].reset_index(drop=True)
     return pd.concat([out, idx], axis=1)

@@ -345,7 +345,7 @@ class MpmScene:
                 if abs(ratio - 1.0) <= 0.5 * sc.settle_force_tol and speed <= sc.settle_speed_mps:
                     return {"settle_s": k * self.dt, "floor_force_ratio": ratio, "speed_mps": speed,
                             "max_speed_mps": top}
-        if abs(ratio - 1.0) <= sc.settle_force_tol and speed <= sc.settle_speed_mps:
+        if abs(ratio - 1.0) <= sc.settle_force_tol and speed <= sc.settle_speed_mps:  # looser at the deadline
             return {"settle_s": max_steps * self.dt, "floor_force_ratio": ratio, "speed_mps": speed,
                     "max_speed_mps": top}
         raise RuntimeError(
