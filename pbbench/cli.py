@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-PERF_TARGETS = ("minislope", "train")
+PERF_TARGETS = ("minislope", "train", "mpm")
 SCALES = ("smoke", "paper", "large")
 
 
@@ -27,6 +27,9 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("target", choices=PERF_TARGETS, help="what to measure")
     perf.add_argument("--seconds", type=float, default=3.0, help="time budget per measurement [s]")
     perf.add_argument("--json", action="store_true", help="print the measurements as JSON")
+    perf.add_argument("--mpm-scale", choices=SCALES, default="smoke",
+                      help="mpm only: the scene preset whose first segment is timed (paper needs a GPU)")
+    perf.add_argument("--scoops", type=_positive, default=1, help="mpm only: scoops timed after settling")
     return p
 
 
@@ -56,6 +59,10 @@ def _perf(args: argparse.Namespace) -> int:
         from pbdata.generators.minislope.perf import measure
 
         result = measure(seconds=args.seconds)
+    elif args.target == "mpm":
+        from pbdata.generators.mpm import measure
+
+        result = measure(args.mpm_scale, scoops=args.scoops)
     else:
         from pbbench.models.perf import measure_train_speed
 
@@ -64,6 +71,8 @@ def _perf(args: argparse.Namespace) -> int:
         print(json.dumps(result, indent=2))
     else:
         for k, v in result.items():
+            if isinstance(v, list):  # per-scoop rows
+                v = json.dumps(v)
             print(f"{k:<40} {v:,.4g}" if isinstance(v, float) else f"{k:<40} {v}")
     return 0
 

@@ -72,10 +72,7 @@ def plan(
     scale: smoke | paper | large (``config_for_scale``); config overrides it when given.
     on_scoop: called after every scoop with a dict of its ids and timings (also logged).
     """
-    missing = [m for m in ("newton", "warp") if importlib.util.find_spec(m) is None]
-    if missing:
-        raise PbdataError(f"pbdata generate mpm needs {' and '.join(missing)}: pip install -e '.[mpm]' "
-                          "(tested: newton==1.8.0, warp-lang==1.19.0)")
+    require_newton()
     cfg = config or config_for_scale(scale, seed)
     hidden = dict(HIDDEN_FIELDS)
     if cfg.record_timing:
@@ -93,6 +90,14 @@ def plan(
         optional_fields=("controller", "controller_visible"),
         batch_units=1,
     )
+
+
+def require_newton() -> None:
+    """Raise a one-line PbdataError when newton or warp is not installed."""
+    missing = [m for m in ("newton", "warp") if importlib.util.find_spec(m) is None]
+    if missing:
+        raise PbdataError(f"the MPM generator needs {' and '.join(missing)}: pip install -e '.[mpm]' "
+                          "(tested: newton==1.8.0, warp-lang==1.19.0)")
 
 
 def build_scene(cfg: MpmConfig, spec: SegmentSpec, seed_value: int, cache_dir: str | None = None):
@@ -190,4 +195,4 @@ def _bar(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit="scoop", disable=not enabled, leave=False, position=1)
 
 
-__all__ = ["HIDDEN_FIELDS", "build_scene", "plan", "run_segment", "scene_seed"]
+__all__ = ["HIDDEN_FIELDS", "build_scene", "plan", "require_newton", "run_segment", "scene_seed"]

@@ -23,13 +23,14 @@ def measure(scale: str = "smoke", seed: int = 0, scoops: int = 1, segment: int =
     kinematic shell). ``compile_s`` is the first solver step (kernel compilation or cache
     load), excluded from the rates.
     """
-    from pbdata.generators.mpm.collect import build_scene, scene_seed
+    from pbdata.generators.mpm.collect import build_scene, require_newton, scene_seed
     from pbdata.generators.mpm.config import config_for_scale
     from pbdata.generators.mpm.controller import draw_scoop
     from pbdata.generators.mpm.materials import GROUPS
     from pbdata.generators.mpm.scene import INACTIVE, REMOVED
     from pbdata.schema import CropGrid
 
+    require_newton()
     cfg = config or config_for_scale(scale, seed)
     spec = cfg.segments[segment]
     t0 = time.perf_counter()
