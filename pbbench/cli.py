@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 PERF_TARGETS = ("minislope", "train", "mpm")
@@ -81,6 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = _parser().parse_args(argv)
     args.argv = argv
+    # deterministic cuBLAS on CUDA (set before the first CUDA call; spawned --jobs workers inherit it)
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     from pbdata.errors import PbdataError
 
     try:

@@ -214,7 +214,7 @@ class TensorData:
         n = m.sum(0).clamp_min(1)
         mean = (y * m).sum(0) / n
         std = (((y - mean) ** 2 * m).sum(0) / n).sqrt()
-        std = torch.where((std > 0) & (m.sum(0) > 1), std, torch.tensor(JOINT_SCALES, dtype=std.dtype))
+        std = torch.where((std > 0) & (m.sum(0) > 1), std, torch.tensor(JOINT_SCALES, dtype=std.dtype, device=std.device))
         return mean.float().cpu(), std.float().cpu()
 
 

@@ -91,8 +91,9 @@ class SceneConfig:
     """Bare floor kept between the pile toe and the task-region edge [m]."""
     settle_min_s: float = 0.5
     """Shortest settling time before the first scoop [s]."""
-    settle_max_s: float = 4.0
-    """Longest settling time; a pile that has not settled by then raises [s]."""
+    settle_max_s: float = 10.0
+    """Longest settling time; a pile that has not settled by then raises [s]. The paper-scale
+    pile (H200) still had its 99.9 % speed quantile at 0.072 m/s after 4 s."""
     settle_force_tol: float = 0.01
     """Settled when the 0.1 s mean floor force is within this fraction of M g [-] (issue 7: 1 %)."""
     settle_speed_mps: float = 0.05
@@ -101,6 +102,9 @@ class SceneConfig:
     """Quantile of particle speeds held to settle_speed_mps [-]: a large pile always has a few
     surface grains still rolling (seen on GPU at paper scale: max 0.14 m/s after 4 s while the
     floor carried 0.9994 M g), so the strict maximum would never settle."""
+    settle_deadline_quantile: float = 0.99
+    """At settle_max_s the speed test falls back to this quantile [-]: a pile whose floor carries
+    M g and whose 99 % of grains are at rest is settled; only a few surface grains still creep."""
 
     def __post_init__(self) -> None:
         _in("task_side_m", self.task_side_m, 1.0, 30.0)
@@ -114,6 +118,8 @@ class SceneConfig:
         _in("settle_force_tol", self.settle_force_tol, 0.0, 1.0)
         _in("settle_speed_mps", self.settle_speed_mps, 0.0, 10.0)
         _in("settle_speed_quantile", self.settle_speed_quantile, 0.0, 1.0, lo_open=False, hi_open=False)
+        _in("settle_deadline_quantile", self.settle_deadline_quantile, 0.0, self.settle_speed_quantile,
+            lo_open=False, hi_open=False)
 
 
 @dataclasses.dataclass(frozen=True)

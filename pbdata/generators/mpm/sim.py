@@ -322,7 +322,8 @@ class MpmScene:
 
         Raises RuntimeError when the 0.1 s mean floor force is not within settle_force_tol of
         M g (issue 7: 1 %) with the settle_speed_quantile of particle speeds under
-        settle_speed_mps by settle_max_s. Returns settle_s, floor_force_ratio, speed_mps (that
+        settle_speed_mps by settle_max_s (at that deadline: within the full tolerance, with the
+        settle_deadline_quantile instead). Returns settle_s, floor_force_ratio, speed_mps (that
         quantile) and max_speed_mps.
         """
         sc = self.cfg.scene
@@ -345,13 +346,16 @@ class MpmScene:
                 if abs(ratio - 1.0) <= 0.5 * sc.settle_force_tol and speed <= sc.settle_speed_mps:
                     return {"settle_s": k * self.dt, "floor_force_ratio": ratio, "speed_mps": speed,
                             "max_speed_mps": top}
-        if abs(ratio - 1.0) <= sc.settle_force_tol and speed <= sc.settle_speed_mps:  # looser at the deadline
+        # looser at the deadline: the full force tolerance, and the speed test on settle_deadline_quantile
+        speeds = np.linalg.norm(self.velocities()[self.status == DYNAMIC], axis=1)
+        late = float(np.quantile(speeds, sc.settle_deadline_quantile))
+        if abs(ratio - 1.0) <= sc.settle_force_tol and late <= sc.settle_speed_mps:
             return {"settle_s": max_steps * self.dt, "floor_force_ratio": ratio, "speed_mps": speed,
                     "max_speed_mps": top}
         raise RuntimeError(
             f"pile did not settle within settle_max_s={sc.settle_max_s} s: floor force / M g = {ratio:.4f} "
             f"(tolerance {sc.settle_force_tol}), {sc.settle_speed_quantile:.1%} speed quantile {speed:.3f} m/s "
-            f"(limit {sc.settle_speed_mps}), max {top:.3f} m/s"
+            f"({sc.settle_deadline_quantile:.0%}: {late:.3f}; limit {sc.settle_speed_mps}), max {top:.3f} m/s"
         )
 
     # ------------------------------------------------------------------- scoop
