@@ -10,8 +10,10 @@ resumed store equals that of a store written in one go.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import multiprocessing
 import os
+import shutil
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -36,6 +38,9 @@ class Plan:
     optional_fields: Sequence[str] = ()
     batch_units: int = 16
     """Units per commit; a kill loses at most this many units of work."""
+    unit_checkpoints: bool = False
+    """make_unit(u, unit_dir) checkpoints a unit's partial work in unit_dir (``<out>.units/``) and
+    continues from it, so a kill loses less than a unit (long GPU units: one MPM segment)."""
 
 
 def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True, workers: int | None = None) -> Store:
@@ -46,8 +51,10 @@ def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True
     the worker count.
     """
     workers = max(1, min(os.cpu_count() or 1, 8) if workers is None else workers)
+    unit_dir = unit_dir_of(out) if plan.unit_checkpoints else None
+    make_unit = functools.partial(plan.make_unit, unit_dir=unit_dir) if unit_dir else plan.make_unit
     # The pool is forked before the store's lock is taken, so no worker inherits the lock.
-    pool = _pool(plan, workers) if workers > 1 and plan.unit_count > 1 else None
+    pool = _pool(make_unit, workers) if workers > 1 and plan.unit_count > 1 else None
     try:
         store = Store.create(out, generator=plan.generator, config=plan.config, optional_fields=plan.optional_fields,
                              hidden_fields=plan.hidden_fields, mode=mode)
@@ -55,14 +62,20 @@ def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True
         if pool is not None:
             pool.terminate()
         raise
+    if unit_dir is not None and mode != "resume":
+        shutil.rmtree(unit_dir, ignore_errors=True)  # partial units of the store just replaced
     done = store.units_done
     bar = _bar(plan.unit_count, done, plan.generator, progress)
-    units = pool.imap(_make_unit, range(done, plan.unit_count)) if pool else map(plan.make_unit, range(done, plan.unit_count))
+    units = pool.imap(_make_unit, range(done, plan.unit_count)) if pool else map(make_unit, range(done, plan.unit_count))
     try:
         while done < plan.unit_count:
             stop = min(done + plan.batch_units, plan.unit_count)
             episodes = [ep for _ in range(done, stop) for ep in next(units)]
             store.append(episodes, units_done=stop)
+            if unit_dir is not None:  # committed: their checkpoints are spent
+                for p in unit_dir.glob("*"):
+                    if _unit_of(p) is not None and _unit_of(p) < stop:
+                        p.unlink(missing_ok=True)
             bar.update(stop - done)
             done = stop
     finally:
@@ -73,16 +86,28 @@ def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True
     return Store.open(out)
 
 
-_PLAN: Plan | None = None  # the plan a forked worker builds units of
+def unit_dir_of(out: str | Path) -> Path:
+    """Folder of a store's unit checkpoints (``Plan.unit_checkpoints``): ``<out>.units`` beside it."""
+    out = Path(out)
+    return out.with_name(out.name + ".units")
+
+
+def _unit_of(path: Path) -> int | None:
+    """Unit number in a checkpoint's name (``<kind>-<unit>.<ext>``), or None."""
+    tail = path.stem.rsplit("-", 1)[-1]
+    return int(tail) if tail.isdigit() else None
+
+
+_MAKE_UNIT: Callable[[int], list[Episode]] | None = None  # what a forked worker builds units with
 
 
 def _make_unit(u: int) -> list[Episode]:
-    return _PLAN.make_unit(u)
+    return _MAKE_UNIT(u)
 
 
-def _pool(plan: Plan, workers: int):
-    global _PLAN
-    _PLAN = plan
+def _pool(make_unit: Callable[[int], list[Episode]], workers: int):
+    global _MAKE_UNIT
+    _MAKE_UNIT = make_unit
     return multiprocessing.get_context("fork").Pool(workers)
 
 

@@ -11,8 +11,11 @@ from __future__ import annotations
 import importlib.util
 import logging
 import math
+import os
+import pickle
 import zlib
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
@@ -78,8 +81,8 @@ def plan(
     if cfg.record_timing:
         hidden["scoop_wall_s"] = ("float64", ())
 
-    def make_unit(u: int) -> list[Episode]:
-        return [run_segment(cfg, u, on_scoop=on_scoop, progress=progress)]
+    def make_unit(u: int, unit_dir: Path | None = None) -> list[Episode]:
+        return [run_segment(cfg, u, on_scoop=on_scoop, progress=progress, unit_dir=unit_dir)]
 
     return Plan(
         generator=f"mpm/{cfg.scale}",
@@ -89,6 +92,7 @@ def plan(
         hidden_fields=hidden,
         optional_fields=("controller", "controller_visible"),
         batch_units=1,
+        unit_checkpoints=True,
     )
 
 
@@ -118,19 +122,35 @@ def run_segment(
     on_scoop: Callable[[dict], None] | None = None,
     progress: bool = False,
     scene=None,
+    unit_dir: str | Path | None = None,
 ) -> Episode:
-    """Simulate segment ``u`` of the collection and return its episode (deterministic in cfg.seed, u)."""
+    """Simulate segment ``u`` of the collection and return its episode (deterministic in cfg.seed, u).
+
+    unit_dir: where the segment checkpoints itself after every scoop (``segment-UUUU.pkl``:
+    scene snapshot, rng state, records so far). A segment that finds its checkpoint there
+    continues after the last finished scoop instead of starting over, so a killed paper-scale
+    collection loses at most one scoop per worker (10-min GPU calls; a segment takes longer).
+    """
     spec = cfg.segments[u]
     mat = GROUPS[spec.material_group]
     sseed = scene_seed(cfg.seed, spec)
     rng = np.random.default_rng([cfg.seed, u])
     grid = CropGrid()
     scene = scene or build_scene(cfg, spec, sseed)
-    settled = scene.settle()
-    work_heading = float(rng.uniform(-math.pi, math.pi))
-    records: list[Record] = []
+    ckpt = None if unit_dir is None else Path(unit_dir) / f"segment-{u:04d}.pkl"
+    saved = _load_checkpoint(ckpt, cfg, u)
+    if saved is None:
+        settled = scene.settle()
+        work_heading = float(rng.uniform(-math.pi, math.pi))
+        records: list[Record] = []
+    else:
+        scene.restore(saved["scene"])
+        rng.bit_generator.state = saved["rng"]
+        settled, work_heading, records = saved["settled"], saved["work_heading"], saved["records"]
+        log.info("mpm segment %d resumed after scoop %d", u, len(records))
     bar = _bar(spec.scoop_count, f"segment {u} ({spec.source}, {spec.material_group})", progress)
-    for i in range(1, spec.scoop_count + 1):
+    bar.update(len(records))
+    for i in range(len(records) + 1, spec.scoop_count + 1):
         world_map = scene.world_map(grid)
         terrain = scene.terrain()
         centre = (float(terrain[:, 0].mean()), float(terrain[:, 1].mean()))
@@ -154,8 +174,35 @@ def run_segment(
         bar.update(1)
         if res.failure_reason == "solver_divergence":
             break  # the scene is lost; the segment ends with this invalid record
+        if ckpt is not None and i < spec.scoop_count:
+            _save_checkpoint(ckpt, {"config": cfg.to_dict(), "unit": u, "scene": scene.snapshot(),
+                                    "rng": rng.bit_generator.state, "settled": settled,
+                                    "work_heading": work_heading, "records": records})
     bar.close()
     return Episode(records)
+
+
+def _save_checkpoint(path: Path, payload: dict) -> None:
+    """Write atomically (temporary file, then rename): a kill mid-write keeps the previous one."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump(payload, f, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path: Path | None, cfg: MpmConfig, u: int) -> dict | None:
+    """The checkpoint of segment ``u`` made with ``cfg``, or None; a foreign one is an error."""
+    if path is None or not path.exists():
+        return None
+    try:
+        with open(path, "rb") as f:
+            saved = pickle.load(f)
+    except (OSError, pickle.UnpicklingError, EOFError) as e:
+        raise PbdataError(f"{path}: unreadable segment checkpoint ({e}); delete it to rerun the segment") from None
+    if saved.get("unit") != u or saved.get("config") != cfg.to_dict():
+        raise PbdataError(f"{path}: checkpoint of another run's segment; delete it or rerun with the flags that made it")
+    return saved
 
 
 def _record(cfg, u, i, spec, sseed, sp, res, pre_h, pre_v, post_h, post_v, settled) -> Record:

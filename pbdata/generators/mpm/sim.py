@@ -316,6 +316,39 @@ class MpmScene:
         self._live.assign((status != REMOVED).astype(np.int32))
         self.solver.notify_model_changed(newton.ModelFlags.MODEL_PROPERTIES)
 
+    # ----------------------------------------------------------- checkpoints
+    def _state_arrays(self, state) -> dict[str, object]:
+        """Every warp array of a Newton State, the ``mpm`` namespace (stress, strain, Jp, ...) included."""
+        wp, newton = self._wp, self._newton
+        out = {}
+        for k, v in vars(state).items():
+            if isinstance(v, wp.array):
+                out[k] = v
+            elif isinstance(v, newton.Model.AttributeNamespace):
+                out.update({f"{k}.{n}": a for n, a in vars(v).items() if isinstance(a, wp.array)})
+        return out
+
+    def snapshot(self) -> dict[str, np.ndarray]:
+        """The scene between scoops (bucket parked): particle status and every state array, as copies.
+
+        ``restore`` of it in a fresh scene of the same segment continues the pile exactly; only
+        the solver's collider-impulse warm start begins cold (the bucket is parked, away from
+        the pile), so later scoops agree with an uninterrupted run to the solver tolerance.
+        """
+        snap = {"status": self.status.copy()}
+        snap.update({f"state.{k}": a.numpy().copy() for k, a in self._state_arrays(self.state_0).items()})
+        return snap
+
+    def restore(self, snap: dict[str, np.ndarray]) -> None:
+        """Load a ``snapshot`` (same segment, same particle count) and park the bucket."""
+        if snap["status"].shape != (self.n,):
+            raise ValueError(f"snapshot holds {snap['status'].shape[0]} particles, this scene {self.n}")
+        self.set_status(snap["status"])
+        for state in (self.state_0, self.state_1):
+            for k, a in self._state_arrays(state).items():
+                a.assign(snap[f"state.{k}"])
+        self._set_bucket(self.park, self.park)
+
     # ------------------------------------------------------------------ settle
     def settle(self) -> dict[str, float]:
         """Step with the bucket parked until the floor carries M g and the pile is at rest.
