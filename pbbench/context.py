@@ -135,8 +135,11 @@ class RunContext:
 
     # -------------------------------------------------------------- caching
     def cached(self, name: str, parts: Sequence[Any], compute: Callable[[], dict]) -> dict:
-        """JSON result of ``compute`` stored under a key of ``parts``; reused when present."""
-        path = self.root / self.scale / "results" / f"{name}-{key_of(*parts)}.json"
+        """JSON result of ``compute`` stored under a key of ``parts`` and the device; reused when present.
+
+        The device is part of every key: results computed on a CPU are never reported as a GPU run's.
+        """
+        path = self.root / self.scale / "results" / f"{name}-{key_of(*parts, device_key(self.device))}.json"
         if path.exists():
             return json.loads(path.read_text())
         result = compute()
@@ -145,3 +148,11 @@ class RunContext:
         tmp.write_text(json.dumps(result, default=float))
         tmp.replace(path)
         return result
+
+
+def device_key(device: str) -> str:
+    """Canonical torch device name for cache keys: "cpu", "cuda:0" (for "cuda" too), ..."""
+    import torch
+
+    d = torch.device(device)
+    return d.type if d.type == "cpu" else f"{d.type}:{d.index or 0}"

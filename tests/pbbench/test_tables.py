@@ -122,3 +122,14 @@ def test_jobs_give_the_same_results_as_a_serial_run(tmp_path):
     b = [(r["group"], r["metric"], r["ours"]) for r in csv.DictReader(open(parallel.with_suffix(".csv")))]
     assert a == b
     assert '"jobs": 2' in parallel.read_text() and '"worker_wall_time_s"' in parallel.read_text()
+
+
+def test_cached_results_are_keyed_by_device(tmp_path):
+    """Never return a result computed on one device to a run on another ("cuda" and "cuda:0" share)."""
+    from pbbench.context import RunContext
+
+    cpu = RunContext(root=tmp_path, device="cpu")
+    assert cpu.cached("t", [1], lambda: {"v": 1}) == {"v": 1}
+    assert cpu.cached("t", [1], lambda: {"v": 99}) == {"v": 1}  # reused on the same device
+    assert RunContext(root=tmp_path, device="cuda").cached("t", [1], lambda: {"v": 2}) == {"v": 2}
+    assert RunContext(root=tmp_path, device="cuda:0").cached("t", [1], lambda: {"v": 3}) == {"v": 2}

@@ -234,3 +234,39 @@ def test_active_region_holds_the_shell_still(newton_ok):
     assert moved[st == INACTIVE].max() == 0.0
     assert moved[st == DYNAMIC].max() > 0.1
     assert res.boundary_motion_m > 0.05  # a 0.2 m margin is too small, and the diagnostic says so
+
+
+@pytest.mark.slow
+def test_killed_segment_continues_from_its_scoop_checkpoint(newton_ok, tmp_path):
+    """Kill a two-scoop segment after scoop 1; the rerun restores the scene and runs only scoop 2.
+
+    Scoop 1 comes back bit for bit from the checkpoint; scoop 2 matches the uninterrupted run
+    to the solver tolerance (only the collider-impulse warm start restarts cold).
+    """
+    from pbdata.generators.mpm.collect import run_segment
+
+    cfg = _tiny_cfg()
+    cfg = dataclasses.replace(cfg, segments=(dataclasses.replace(cfg.segments[0], scoop_count=2),))
+    whole = run_segment(cfg, 0).records
+
+    def kill_after_first(info):
+        if info["scoop_index"] == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run_segment(cfg, 0, unit_dir=tmp_path, on_scoop=kill_after_first)
+    assert not (tmp_path / "segment-0000.pkl").exists()  # the kill came before the checkpoint
+    seen = []
+    with pytest.raises(KeyboardInterrupt):  # now kill once the checkpoint of scoop 1 is written
+        run_segment(cfg, 0, unit_dir=tmp_path, on_scoop=lambda i: seen.append(i["scoop_index"]) or
+                    (i["scoop_index"] == 2 and (_ for _ in ()).throw(KeyboardInterrupt)))
+    assert seen == [1, 2] and (tmp_path / "segment-0000.pkl").exists()
+    seen.clear()
+    resumed = run_segment(cfg, 0, unit_dir=tmp_path, on_scoop=lambda i: seen.append(i["scoop_index"])).records
+    assert seen == [2]  # scoop 1 was not simulated again
+    np.testing.assert_array_equal(resumed[0]["pre_height_m"], whole[0]["pre_height_m"])
+    np.testing.assert_array_equal(resumed[0]["outcome"], whole[0]["outcome"])
+    np.testing.assert_array_equal(resumed[1]["action"], whole[1]["action"])  # rng state restored
+    np.testing.assert_allclose(resumed[1]["pre_height_m"], whole[1]["pre_height_m"], atol=1e-6, equal_nan=True)
+    assert resumed[1]["outcome"][0] == pytest.approx(whole[1]["outcome"][0], rel=0.05, abs=2e-3)
+    np.testing.assert_allclose(resumed[1]["post_height_m"], whole[1]["post_height_m"], atol=0.03, equal_nan=True)
