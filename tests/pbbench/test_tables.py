@@ -40,6 +40,14 @@ def test_unknown_table_lists_valid_names():
     assert r.stderr.strip().splitlines() == [f"pbbench: error: unknown table 'table99'; valid: {', '.join(tables.NAMES)}"]
 
 
+def test_perf_mpm_rejects_a_bad_scoop_count_before_simulating():
+    """`pbbench perf mpm --scoops 0` is a usage error naming the flag (exit 2), not a simulation."""
+    r = subprocess.run([sys.executable, "-m", "pbbench.cli", "perf", "mpm", "--scoops", "0"], capture_output=True,
+                       text=True)
+    assert r.returncode == 2
+    assert "--scoops" in r.stderr and "must be >= 1" in r.stderr
+
+
 def test_table2_smoke_interventions_and_tile_counts(tmp_root):
     """table2 reports every intervention row with all six outputs, and the tiles the reads touch."""
     (md,) = tables.run("table2", scale="smoke", progress=False, root=tmp_root)
