@@ -94,7 +94,7 @@ def _meta(ctx: RunContext, title: str) -> dict:
             "config": {"train": mpm.MPM_TRAIN, "model": mpm.MPM_MODEL, "scale": ctx.scale,
                        "epoch_scale": ctx.train_config(0).epoch_scale},
             "mpm_collection": {"path": str(store.path), "generator": store.meta.get("generator"),
-                               "scale": store.config.get("scale")}}
+                               "scale": store.config.get("scale"), "made_on": store.meta.get("made_on", [])}}
 
 
 def table4(ctx: RunContext) -> tuple[list[lb.Row], dict]:

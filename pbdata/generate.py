@@ -38,6 +38,9 @@ class Plan:
     optional_fields: Sequence[str] = ()
     batch_units: int = 16
     """Units per commit; a kill loses at most this many units of work."""
+    made_on: Callable[[], Mapping[str, Any]] | None = None
+    """Called once per run in the writing process: what the units are made on (e.g. the GPU);
+    kept with the episodes it made (``Store.append(made_on=)``), outside the content hash."""
     unit_checkpoints: bool = False
     """make_unit(u, unit_dir) checkpoints a unit's partial work in unit_dir (``<out>.units/``) and
     continues from it, so a kill loses less than a unit (long GPU units: one MPM segment)."""
@@ -64,6 +67,7 @@ def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True
         raise
     if unit_dir is not None and mode != "resume":
         shutil.rmtree(unit_dir, ignore_errors=True)  # partial units of the store just replaced
+    made_on = plan.made_on() if plan.made_on else None
     done = store.units_done
     bar = _bar(plan.unit_count, done, plan.generator, progress)
     units = pool.imap(_make_unit, range(done, plan.unit_count)) if pool else map(make_unit, range(done, plan.unit_count))
@@ -71,7 +75,7 @@ def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True
         while done < plan.unit_count:
             stop = min(done + plan.batch_units, plan.unit_count)
             episodes = [ep for _ in range(done, stop) for ep in next(units)]
-            store.append(episodes, units_done=stop)
+            store.append(episodes, units_done=stop, made_on=made_on)
             if unit_dir is not None:  # committed: their checkpoints are spent
                 for p in unit_dir.glob("*"):
                     if _unit_of(p) is not None and _unit_of(p) < stop:

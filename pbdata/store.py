@@ -355,10 +355,13 @@ class Store:
         self.close()
 
     # ------------------------------------------------------------------ writing
-    def append(self, episodes: Sequence[Episode], units_done: int | None = None) -> None:
+    def append(self, episodes: Sequence[Episode], units_done: int | None = None,
+               made_on: Mapping[str, Any] | None = None) -> None:
         """Write whole episodes and commit them as one batch.
 
-        ``units_done`` records a generator's progress in the same atomic commit.
+        ``units_done`` records a generator's progress in the same atomic commit. ``made_on``
+        (JSON-able, e.g. the GPU and library versions that simulated them) is kept per run of
+        consecutive episodes in ``meta["made_on"]``: [{"episodes": [first, stop), ...}, ...].
         """
         if not self.writable:
             raise StoreError(f"{self.path}: opened read-only; use Store.create(..., mode='resume') to append")
@@ -396,6 +399,14 @@ class Store:
             "units": self.units_done if units_done is None else int(units_done),
         }
         meta["content_hash"] = content_hash(all_digests)
+        if made_on is not None:
+            runs = [dict(r) for r in meta.get("made_on", [])]
+            entry = json.loads(_canonical(made_on))
+            if runs and runs[-1]["episodes"][1] == e0 and {k: v for k, v in runs[-1].items() if k != "episodes"} == entry:
+                runs[-1]["episodes"] = [runs[-1]["episodes"][0], e0 + len(episodes)]
+            else:
+                runs.append({"episodes": [e0, e0 + len(episodes)], **entry})
+            meta["made_on"] = runs
         self._group.attrs["pilebelief"] = meta  # the commit point: one atomic zarr.json rename
         self.meta = meta
 

@@ -54,3 +54,21 @@ def test_a_new_store_discards_stale_checkpoints(tmp_path):
     log: list = []
     generate.run(_plan(log, crash_unit=None), out, mode="overwrite", progress=False, workers=1)
     assert (1, "step1") in log
+
+
+def test_made_on_is_kept_per_run_of_episodes_outside_the_hash(tmp_path):
+    """A resume on another machine adds a second made_on entry; the same machine extends the entry."""
+    out = tmp_path / "s.zarr"
+    p = _plan([], crash_unit=1)
+    p.made_on = lambda: {"gpu": "A"}
+    with pytest.raises(KeyboardInterrupt):
+        generate.run(p, out, progress=False, workers=1)
+    p = _plan([], crash_unit=None)
+    p.made_on = lambda: {"gpu": "B"}
+    store = generate.run(p, out, mode="resume", progress=False, workers=1)
+    assert store.meta["made_on"] == [{"episodes": [0, 1], "gpu": "A"}, {"episodes": [1, 3], "gpu": "B"}]
+    same = _plan([], crash_unit=None)
+    same.made_on = lambda: {"gpu": "A"}
+    one = generate.run(same, tmp_path / "one.zarr", progress=False, workers=1)
+    assert one.meta["made_on"] == [{"episodes": [0, 3], "gpu": "A"}]
+    assert one.content_hash == store.content_hash

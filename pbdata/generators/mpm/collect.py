@@ -13,6 +13,8 @@ import logging
 import math
 import os
 import pickle
+import platform
+import subprocess
 import zlib
 from collections.abc import Callable
 from pathlib import Path
@@ -93,7 +95,31 @@ def plan(
         optional_fields=("controller", "controller_visible"),
         batch_units=1,
         unit_checkpoints=True,
+        made_on=lambda: made_on(cfg),
     )
+
+
+def made_on(cfg: MpmConfig) -> dict:
+    """The simulating machine: warp device, GPU name and driver (from nvidia-smi, so no CUDA context
+    exists before the workers fork), warp and newton versions."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    gpu = ""
+    try:
+        out = subprocess.run(["nvidia-smi", "--query-gpu=name,memory.total,driver_version", "--format=csv,noheader"],
+                             capture_output=True, text=True, timeout=20)
+        gpu = out.stdout.strip().splitlines()[0] if out.returncode == 0 and out.stdout.strip() else ""
+    except (OSError, subprocess.SubprocessError):
+        pass
+    device = cfg.solver.device or ("cuda:0" if gpu else "cpu")  # warp's default device
+    versions = {}
+    for pkg in ("warp-lang", "newton"):
+        try:
+            versions[pkg] = version(pkg)
+        except PackageNotFoundError:
+            versions[pkg] = ""
+    return {"device": device, "gpu": gpu if device.startswith("cuda") else "", "cpu": platform.processor() or
+            platform.machine(), "versions": versions}
 
 
 def require_newton() -> None:
@@ -242,4 +268,4 @@ def _bar(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit="scoop", disable=not enabled, leave=False, position=1)
 
 
-__all__ = ["HIDDEN_FIELDS", "build_scene", "plan", "require_newton", "run_segment", "scene_seed"]
+__all__ = ["HIDDEN_FIELDS", "build_scene", "made_on", "plan", "require_newton", "run_segment", "scene_seed"]

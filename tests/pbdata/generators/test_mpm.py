@@ -240,8 +240,9 @@ def test_active_region_holds_the_shell_still(newton_ok):
 def test_killed_segment_continues_from_its_scoop_checkpoint(newton_ok, tmp_path):
     """Kill a two-scoop segment after scoop 1; the rerun restores the scene and runs only scoop 2.
 
-    Scoop 1 comes back bit for bit from the checkpoint; scoop 2 matches the uninterrupted run
-    to the solver tolerance (only the collider-impulse warm start restarts cold).
+    Scoop 1 comes back bit for bit from the checkpoint and scoop 2 starts from the same pile
+    and rng state; only the collider-impulse warm start restarts cold, so scoop 2 matches the
+    uninterrupted run in its load and its surface, not grain by grain.
     """
     from pbdata.generators.mpm.collect import run_segment
 
@@ -257,9 +258,14 @@ def test_killed_segment_continues_from_its_scoop_checkpoint(newton_ok, tmp_path)
         run_segment(cfg, 0, unit_dir=tmp_path, on_scoop=kill_after_first)
     assert not (tmp_path / "segment-0000.pkl").exists()  # the kill came before the checkpoint
     seen = []
+
+    def kill_in_second(info):
+        seen.append(info["scoop_index"])
+        if info["scoop_index"] == 2:
+            raise KeyboardInterrupt
+
     with pytest.raises(KeyboardInterrupt):  # now kill once the checkpoint of scoop 1 is written
-        run_segment(cfg, 0, unit_dir=tmp_path, on_scoop=lambda i: seen.append(i["scoop_index"]) or
-                    (i["scoop_index"] == 2 and (_ for _ in ()).throw(KeyboardInterrupt)))
+        run_segment(cfg, 0, unit_dir=tmp_path, on_scoop=kill_in_second)
     assert seen == [1, 2] and (tmp_path / "segment-0000.pkl").exists()
     seen.clear()
     resumed = run_segment(cfg, 0, unit_dir=tmp_path, on_scoop=lambda i: seen.append(i["scoop_index"])).records
@@ -269,4 +275,9 @@ def test_killed_segment_continues_from_its_scoop_checkpoint(newton_ok, tmp_path)
     np.testing.assert_array_equal(resumed[1]["action"], whole[1]["action"])  # rng state restored
     np.testing.assert_allclose(resumed[1]["pre_height_m"], whole[1]["pre_height_m"], atol=1e-6, equal_nan=True)
     assert resumed[1]["outcome"][0] == pytest.approx(whole[1]["outcome"][0], rel=0.05, abs=2e-3)
-    np.testing.assert_allclose(resumed[1]["post_height_m"], whole[1]["post_height_m"], atol=0.03, equal_nan=True)
+    # after the scoop single grains at the trench rim may land elsewhere (granular flow is chaotic
+    # under any perturbation, GPU atomics included): the same surface, not the same grains
+    a, b = resumed[1]["post_height_m"], whole[1]["post_height_m"]
+    both = resumed[1]["post_valid"] & whole[1]["post_valid"]
+    assert np.mean(np.abs(a - b)[both]) < 0.005
+    assert np.mean(np.abs(a - b)[both] > 0.03) < 0.02
