@@ -281,3 +281,31 @@ def test_killed_segment_continues_from_its_scoop_checkpoint(newton_ok, tmp_path)
     both = resumed[1]["post_valid"] & whole[1]["post_valid"]
     assert np.mean(np.abs(a - b)[both]) < 0.005
     assert np.mean(np.abs(a - b)[both] > 0.03) < 0.05  # CPU smoke scene: 6 of 228 cells
+
+
+def test_profile_slope_recovers_a_lattice_cones_flank():
+    """Fit the flank of 0.8 m lattice cones at 26-52 deg to within 2.5 deg (no solver involved)."""
+    from pbdata.generators.mpm.calibrate import profile_slope_deg
+    from pbdata.generators.mpm.scene import Heap
+
+    for deg in (26.0, 35.0, 43.0, 52.0):
+        q = lattice([Heap(15.0, 15.0, 0.8, math.tan(math.radians(deg)), 0.0)], 3.0, 0.092)
+        fitted, peak = profile_slope_deg(q, 0.046, 0.092)
+        assert fitted == pytest.approx(deg, abs=2.5)
+        assert peak == pytest.approx(0.8, abs=0.1)
+
+
+@pytest.mark.slow
+def test_cohesionless_heap_stands_at_its_angle_only_with_a_higher_mu(newton_ok):
+    """The repose check as measured (docs/mpm.md): a 30 deg cohesionless cone built at 30 deg
+    slumps under the Mohr-Coulomb mu (0.566) and stands at mu = 1.3; the cohesive 1850 group
+    (39 deg, 600 Pa) stands at 31 deg."""
+    from pbdata.generators.mpm.calibrate import repose_angle
+
+    rule = repose_angle(1400, steepness=1.0, height_m=0.6)
+    assert rule["friction_mu"] == pytest.approx(0.566, abs=1e-3)
+    assert rule["peak_loss"] > 0.2 and rule["rest_deg"] < rule["built_deg"] - 5.0
+    high = repose_angle(1400, steepness=1.0, height_m=0.6, mu=1.3)
+    assert high["peak_loss"] < 0.05
+    cohesive = repose_angle(1850, steepness=0.85, height_m=0.6)
+    assert cohesive["peak_loss"] < 0.02 and cohesive["rest_deg"] == pytest.approx(cohesive["built_deg"], abs=1.0)
