@@ -51,6 +51,7 @@ class RunContext:
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
+        self.device = device_key(self.device)  # one name per device in every cache key
         self._stores: dict[str, Store] = {}
 
     # ----------------------------------------------------------------- data
@@ -139,7 +140,7 @@ class RunContext:
 
         The device is part of every key: results computed on a CPU are never reported as a GPU run's.
         """
-        path = self.root / self.scale / "results" / f"{name}-{key_of(*parts, device_key(self.device))}.json"
+        path = self.root / self.scale / "results" / f"{name}-{key_of(*parts, self.device)}.json"
         if path.exists():
             return json.loads(path.read_text())
         result = compute()

@@ -58,7 +58,7 @@ def fold_errors(ctx: RunContext) -> dict[int, pd.DataFrame]:
 
             def compute(fold=fold, held=held, seed=seed, key=key):
                 models = mpm.train_fold(store, fold.train, seed, ctx.device, scale,
-                                        ctx.root / ctx.scale / "ckpt" / "mpm" / key_of(*key) / f"fold{fold.held_out}")
+                                        ctx.root / ctx.scale / "ckpt" / "mpm" / key_of(*key, ctx.device) / f"fold{fold.held_out}")
                 parts = [mpm.target_errors(models[label], store, held, window, ctx.device, index=idx).assign(condition=label)
                          for label, window in mpm.CONDITIONS.items()]
                 parts.append(mpm.target_errors(models["Recent three"], store, held, "recent", ctx.device,

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 import zlib
 from collections.abc import Mapping, Sequence
@@ -173,6 +174,8 @@ def derive_seed(seed: int, *names: object) -> int:
 
 def configure_torch(cfg: TrainConfig) -> None:
     """Threads and determinism, from the config (seeds are set where models are built)."""
+    if cfg.deterministic:  # deterministic cuBLAS; read at the first cuBLAS call, so set it before
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     torch.use_deterministic_algorithms(cfg.deterministic, warn_only=True)

@@ -4,7 +4,10 @@ A generator is a ``Plan``: a count of work units and a deterministic function th
 unit number into whole episodes (a unit may hold several episodes, e.g. one matched group).
 Each unit draws from its own ``np.random.default_rng([seed, unit])``, so skipping committed
 units on ``--resume`` reproduces the uninterrupted run bit for bit, and the content hash of a
-resumed store equals that of a store written in one go.
+resumed store equals that of a store written in one go. A plan with ``unit_checkpoints``
+also continues a unit killed part-way from its checkpoint; that unit then equals an
+uninterrupted one only as far as its generator's checkpoint restores (MPM: same pile and rng,
+cold solver warm starts; docs/mpm.md).
 """
 
 from __future__ import annotations
@@ -32,8 +35,9 @@ class Plan:
     """Full JSON-able config (resume refuses a store made with a different one)."""
     unit_count: int
     """Number of work units."""
-    make_unit: Callable[[int], list[Episode]]
-    """Deterministic: unit number -> episodes (episode ids must increase with units)."""
+    make_unit: Callable[..., list[Episode]]
+    """Deterministic: unit number -> episodes (episode ids must increase with units); with
+    ``unit_checkpoints`` it also takes ``unit_dir=``."""
     hidden_fields: Mapping[str, tuple[str, Sequence[int]]] = dataclasses.field(default_factory=dict)
     optional_fields: Sequence[str] = ()
     batch_units: int = 16
@@ -87,6 +91,8 @@ def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True
         store.close()
         if pool is not None:
             pool.terminate()
+    if unit_dir is not None and done == plan.unit_count:
+        shutil.rmtree(unit_dir, ignore_errors=True)  # finished: no partial unit left to continue
     return Store.open(out)
 
 

@@ -5,7 +5,9 @@ Layout::
     STORE.zarr/
     ├── zarr.json              root attrs["pilebelief"]: format, schema_version, generator,
     │                          config, code_version, grid, fields, hidden_fields,
-    │                          committed {records, episodes}, content_hash
+    │                          committed {records, episodes}, content_hash, made_on
+    │                          (optional: [{episodes: [first, stop), device, ...}], what made
+    │                          them; outside the hash)
     ├── records/<field>/       (N, *shape) one array per data field of pbdata.schema
     ├── hidden/<field>/        (N, ...) simulator state that models never receive
     └── episodes/
@@ -401,6 +403,8 @@ class Store:
         meta["content_hash"] = content_hash(all_digests)
         if made_on is not None:
             runs = [dict(r) for r in meta.get("made_on", [])]
+            if "episodes" in made_on:
+                raise ValueError("made_on must not hold the key 'episodes' (the store writes that range)")
             entry = json.loads(_canonical(made_on))
             if runs and runs[-1]["episodes"][1] == e0 and {k: v for k, v in runs[-1].items() if k != "episodes"} == entry:
                 runs[-1]["episodes"] = [runs[-1]["episodes"][0], e0 + len(episodes)]

@@ -40,7 +40,7 @@ def test_killed_unit_resumes_from_its_checkpoint_and_spent_ones_are_removed(tmp_
     log.clear()
     store = generate.run(_plan(log, crash_unit=None), out, mode="resume", progress=False, workers=1)
     assert log == [(1, "step2"), (2, "step1"), (2, "step2")]
-    assert store.units_done == 3 and list(units.iterdir()) == []
+    assert store.units_done == 3 and not units.exists()  # finished: the folder goes too
 
     fresh = generate.run(_plan([], crash_unit=None), tmp_path / "fresh.zarr", progress=False, workers=1)
     assert store.content_hash == fresh.content_hash

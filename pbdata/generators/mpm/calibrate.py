@@ -10,7 +10,7 @@ rest (``MpmScene.settle``), and fits the slope of the radial surface profile.
 Profile: particles binned by radius from the cone axis (bins of one lattice spacing); the
 surface of a bin is its highest z + r. The slope is the least-squares line through the bins
 whose surface lies between 20 % and 80 % of the peak (away from the rounded crest and the
-toe). One run takes minutes on the CPU (~1,000 particles): a check, not part of collection.
+toe). One run takes 13-180 s on the CPU (400-1,200 particles): a check, not part of collection.
 """
 
 from __future__ import annotations

@@ -15,6 +15,7 @@ import os
 import pickle
 import platform
 import subprocess
+import sys
 import zlib
 from collections.abc import Callable
 from pathlib import Path
@@ -28,6 +29,7 @@ from pbdata.generators.mpm.controller import CONTROLLER_VISIBLE, draw_scoop
 from pbdata.generators.mpm.materials import GROUPS
 from pbdata.generators.mpm.scene import draw_heaps, lattice
 from pbdata.schema import CROP_SHAPE, CropGrid, Episode, Record
+from pbdata.store import code_version
 
 log = logging.getLogger("pbdata.mpm")
 
@@ -100,26 +102,29 @@ def plan(
 
 
 def made_on(cfg: MpmConfig) -> dict:
-    """The simulating machine: warp device, GPU name and driver (from nvidia-smi, so no CUDA context
-    exists before the workers fork), warp and newton versions."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    gpu = ""
+    """The simulating device as warp sees it (asked in a subprocess: this process forks the
+    workers and must not hold a CUDA context), with warp and newton versions. On a GPU:
+    {"device": "cuda:0", "gpu": "NVIDIA H100 80GB HBM3", ...}; on the CPU gpu is ""."""
+    code = ("import warp as wp, sys; wp.config.quiet = True; wp.init(); "
+            f"d = wp.get_device({cfg.solver.device!r}) if {cfg.solver.device!r} else wp.get_preferred_device(); "
+            "print('device=' + d.alias); print('gpu=' + (d.name if d.is_cuda else ''))")
+    device, gpu = "unknown", ""
     try:
-        out = subprocess.run(["nvidia-smi", "--query-gpu=name,memory.total,driver_version", "--format=csv,noheader"],
-                             capture_output=True, text=True, timeout=20)
-        gpu = out.stdout.strip().splitlines()[0] if out.returncode == 0 and out.stdout.strip() else ""
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+        found = dict(line.split("=", 1) for line in out.stdout.splitlines() if line.startswith(("device=", "gpu=")))
+        if out.returncode == 0 and "device" in found:
+            device, gpu = found["device"], found.get("gpu", "")
     except (OSError, subprocess.SubprocessError):
         pass
-    device = cfg.solver.device or ("cuda:0" if gpu else "cpu")  # warp's default device
+    from importlib.metadata import PackageNotFoundError, version
+
     versions = {}
     for pkg in ("warp-lang", "newton"):
         try:
             versions[pkg] = version(pkg)
         except PackageNotFoundError:
             versions[pkg] = ""
-    return {"device": device, "gpu": gpu if device.startswith("cuda") else "", "cpu": platform.processor() or
-            platform.machine(), "versions": versions}
+    return {"device": device, "gpu": gpu, "cpu": platform.processor() or platform.machine(), "versions": versions}
 
 
 def require_newton() -> None:
@@ -152,10 +157,11 @@ def run_segment(
 ) -> Episode:
     """Simulate segment ``u`` of the collection and return its episode (deterministic in cfg.seed, u).
 
-    unit_dir: where the segment checkpoints itself after every scoop (``segment-UUUU.pkl``:
-    scene snapshot, rng state, records so far). A segment that finds its checkpoint there
-    continues after the last finished scoop instead of starting over, so a killed paper-scale
-    collection loses at most one scoop per worker (10-min GPU calls; a segment takes longer).
+    unit_dir: where the segment checkpoints itself after settling and after every scoop
+    (``segment-UUUU.pkl``: scene snapshot, rng state, records so far). A segment that finds
+    its checkpoint there continues from it instead of starting over, so a killed paper-scale
+    collection loses at most the scoop (or settle) in flight per worker (10-min GPU calls; a
+    segment takes longer).
     """
     spec = cfg.segments[u]
     mat = GROUPS[spec.material_group]
@@ -169,6 +175,8 @@ def run_segment(
         settled = scene.settle()
         work_heading = float(rng.uniform(-math.pi, math.pi))
         records: list[Record] = []
+        if ckpt is not None:  # settling a paper pile alone can take minutes of a 10-min call
+            _save_checkpoint(ckpt, _checkpoint(cfg, u, scene, rng, settled, work_heading, records))
     else:
         scene.restore(saved["scene"])
         rng.bit_generator.state = saved["rng"]
@@ -201,11 +209,15 @@ def run_segment(
         if res.failure_reason == "solver_divergence":
             break  # the scene is lost; the segment ends with this invalid record
         if ckpt is not None and i < spec.scoop_count:
-            _save_checkpoint(ckpt, {"config": cfg.to_dict(), "unit": u, "scene": scene.snapshot(),
-                                    "rng": rng.bit_generator.state, "settled": settled,
-                                    "work_heading": work_heading, "records": records})
+            _save_checkpoint(ckpt, _checkpoint(cfg, u, scene, rng, settled, work_heading, records))
     bar.close()
     return Episode(records)
+
+
+def _checkpoint(cfg: MpmConfig, u: int, scene, rng, settled: dict, work_heading: float, records: list) -> dict:
+    """What a segment needs to continue after its last finished scoop (or after settling)."""
+    return {"config": cfg.to_dict(), "code_version": code_version(), "unit": u, "scene": scene.snapshot(),
+            "rng": rng.bit_generator.state, "settled": settled, "work_heading": work_heading, "records": records}
 
 
 def _save_checkpoint(path: Path, payload: dict) -> None:
@@ -224,10 +236,14 @@ def _load_checkpoint(path: Path | None, cfg: MpmConfig, u: int) -> dict | None:
     try:
         with open(path, "rb") as f:
             saved = pickle.load(f)
-    except (OSError, pickle.UnpicklingError, EOFError) as e:
-        raise PbdataError(f"{path}: unreadable segment checkpoint ({e}); delete it to rerun the segment") from None
-    if saved.get("unit") != u or saved.get("config") != cfg.to_dict():
+    except Exception as e:  # noqa: BLE001 - any unpickling failure means the same thing here
+        raise PbdataError(f"{path}: unreadable segment checkpoint ({type(e).__name__}: {e}); "
+                          "delete it to rerun the segment") from None
+    if not isinstance(saved, dict) or saved.get("unit") != u or saved.get("config") != cfg.to_dict():
         raise PbdataError(f"{path}: checkpoint of another run's segment; delete it or rerun with the flags that made it")
+    if saved.get("code_version") != code_version():
+        raise PbdataError(f"{path}: checkpoint made by other code ({saved.get('code_version')}, now "
+                          f"{code_version()}); delete it to rerun the segment with this code")
     return saved
 
 

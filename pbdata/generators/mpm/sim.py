@@ -157,6 +157,7 @@ class MpmScene:
         mc.strain_basis = sc.strain_basis
         self.solver = SolverImplicitMPM(model, mc)
         self.state_0, self.state_1 = model.state(), model.state()
+        self._state_keys = tuple(self._state_arrays(self.state_0))  # before the solver adds scratch aliases
         index = self.solver.collider_body_index.numpy()
         self.bucket_collider = int(np.nonzero(index == self.body)[0][0])
         self.ground_collider = int(np.nonzero(index == -1)[0][0])
@@ -331,12 +332,14 @@ class MpmScene:
     def snapshot(self) -> dict[str, np.ndarray]:
         """The scene between scoops (bucket parked): particle status and every state array, as copies.
 
-        ``restore`` of it in a fresh scene of the same segment continues the pile exactly; only
-        the solver's collider-impulse warm start begins cold (the bucket is parked, away from
-        the pile), so later scoops agree with an uninterrupted run to the solver tolerance.
+        Only the arrays a fresh ``model.state()`` has (after a step Newton also aliases solver
+        scratch into the state). ``restore`` of it in a fresh scene of the same segment continues
+        the pile exactly; the solver's warm starts (collider impulses, stress field) begin cold,
+        so later scoops match an uninterrupted run in load and surface, not grain by grain.
         """
+        arrays = self._state_arrays(self.state_0)
         snap = {"status": self.status.copy()}
-        snap.update({f"state.{k}": a.numpy().copy() for k, a in self._state_arrays(self.state_0).items()})
+        snap.update({f"state.{k}": arrays[k].numpy().copy() for k in self._state_keys})
         return snap
 
     def restore(self, snap: dict[str, np.ndarray]) -> None:
@@ -345,8 +348,9 @@ class MpmScene:
             raise ValueError(f"snapshot holds {snap['status'].shape[0]} particles, this scene {self.n}")
         self.set_status(snap["status"])
         for state in (self.state_0, self.state_1):
-            for k, a in self._state_arrays(state).items():
-                a.assign(snap[f"state.{k}"])
+            arrays = self._state_arrays(state)
+            for k in self._state_keys:
+                arrays[k].assign(snap[f"state.{k}"])
         self._set_bucket(self.park, self.park)
 
     # ------------------------------------------------------------------ settle
