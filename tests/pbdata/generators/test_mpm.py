@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
 import subprocess
 import sys
 
@@ -238,7 +239,8 @@ def test_active_region_holds_the_shell_still(newton_ok):
 
 @pytest.mark.slow
 def test_killed_segment_continues_from_its_scoop_checkpoint(newton_ok, tmp_path):
-    """Kill a two-scoop segment after scoop 1; the rerun restores the scene and runs only scoop 2.
+    """Kill a two-scoop segment in scoop 1, then in scoop 2; each rerun continues from the last
+    checkpoint (settled pile, then after scoop 1) and the last one runs only scoop 2.
 
     Scoop 1 comes back bit for bit from the checkpoint and scoop 2 starts from the same pile
     and rng state; only the collider-impulse warm start restarts cold, so scoop 2 matches the
@@ -256,7 +258,8 @@ def test_killed_segment_continues_from_its_scoop_checkpoint(newton_ok, tmp_path)
 
     with pytest.raises(KeyboardInterrupt):
         run_segment(cfg, 0, unit_dir=tmp_path, on_scoop=kill_after_first)
-    assert not (tmp_path / "segment-0000.pkl").exists()  # the kill came before the checkpoint
+    with open(tmp_path / "segment-0000.pkl", "rb") as f:  # the settled pile, no scoop yet
+        assert pickle.load(f)["records"] == []
     seen = []
 
     def kill_in_second(info):
