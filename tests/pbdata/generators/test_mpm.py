@@ -242,9 +242,9 @@ def test_killed_segment_continues_from_its_scoop_checkpoint(newton_ok, tmp_path)
     """Kill a two-scoop segment in scoop 1, then in scoop 2; each rerun continues from the last
     checkpoint (settled pile, then after scoop 1) and the last one runs only scoop 2.
 
-    Scoop 1 comes back bit for bit from the checkpoint and scoop 2 starts from the same pile
-    and rng state; only the collider-impulse warm start restarts cold, so scoop 2 matches the
-    uninterrupted run in its load and its surface, not grain by grain.
+    Each restored scene is the saved pile with the saved rng state; only the solver's warm
+    starts restart cold, so the scoops match the uninterrupted run in their actions exactly and
+    in load and surface, not grain by grain.
     """
     from pbdata.generators.mpm.collect import run_segment
 
@@ -273,17 +273,17 @@ def test_killed_segment_continues_from_its_scoop_checkpoint(newton_ok, tmp_path)
     seen.clear()
     resumed = run_segment(cfg, 0, unit_dir=tmp_path, on_scoop=lambda i: seen.append(i["scoop_index"])).records
     assert seen == [2]  # scoop 1 was not simulated again
-    np.testing.assert_array_equal(resumed[0]["pre_height_m"], whole[0]["pre_height_m"])
-    np.testing.assert_array_equal(resumed[0]["outcome"], whole[0]["outcome"])
-    np.testing.assert_array_equal(resumed[1]["action"], whole[1]["action"])  # rng state restored
-    np.testing.assert_allclose(resumed[1]["pre_height_m"], whole[1]["pre_height_m"], atol=1e-6, equal_nan=True)
-    assert resumed[1]["outcome"][0] == pytest.approx(whole[1]["outcome"][0], rel=0.05, abs=2e-3)
-    # after the scoop single grains at the trench rim may land elsewhere (granular flow is chaotic
-    # under any perturbation, GPU atomics included): the same surface, not the same grains
-    a, b = resumed[1]["post_height_m"], whole[1]["post_height_m"]
-    both = resumed[1]["post_valid"] & whole[1]["post_valid"]
-    assert np.mean(np.abs(a - b)[both]) < 0.005
-    assert np.mean(np.abs(a - b)[both] > 0.03) < 0.05  # CPU smoke scene: 6 of 228 cells
+    np.testing.assert_array_equal(resumed[0]["pre_height_m"], whole[0]["pre_height_m"])  # the settled pile
+    for i in range(2):  # both scoops ran from a restored scene
+        np.testing.assert_array_equal(resumed[i]["action"], whole[i]["action"])  # rng state restored
+        assert resumed[i]["outcome"][0] == pytest.approx(whole[i]["outcome"][0], rel=0.05, abs=2e-3)
+        # single grains at the trench rim may land elsewhere (granular flow is chaotic under any
+        # perturbation, GPU atomics included): the same surface, not the same grains
+        for key, valid in (("pre_height_m", "pre_valid"), ("post_height_m", "post_valid")):
+            a, b = resumed[i][key], whole[i][key]
+            both = resumed[i][valid] & whole[i][valid]
+            assert np.mean(np.abs(a - b)[both]) < 0.005, (i, key)
+            assert np.mean(np.abs(a - b)[both] > 0.03) < 0.05, (i, key)  # CPU smoke scene: 6 of 228 cells
 
 
 def test_profile_slope_recovers_a_lattice_cones_flank():
