@@ -24,6 +24,7 @@ from pbdata.generators.minislope.config import (
     WorldConfig,
 )
 from pbdata.generators.minislope.physics import (
+    QUANTUM_M,
     Action,
     RelaxStats,
     ScoopLedger,
@@ -60,6 +61,7 @@ from pbdata.generators.minislope.world import (
 )
 
 __all__ = [
+    "QUANTUM_M",
     "Action",
     "BucketConfig",
     "FailureConfig",

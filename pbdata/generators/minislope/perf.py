@@ -6,13 +6,12 @@
   convergence from a full-grid start) and inside scoops (the relax stage of real scoops,
   whose boxes are small);
 - the memcpy ceiling measured in the same run: the kernel streams, per cell update, the
-  cell's height and support in and its height out, so the ceiling is the rate at which
-  ``np.copyto`` copies those same two (N, N) float64 arrays, in cells/s; and the kernel's
-  fraction of it;
+  cell's height and support quanta in and its height quanta out (int32, fixed point), so the
+  ceiling is the rate at which ``np.copyto`` copies those same two (N, N) int32 arrays, in
+  cells/s; and the kernel's fraction of it (the world's float64 arrays copy at
+  ``memcpy_f64_cell_updates_per_s``);
 - the same kernel batched: ``relax_batch`` over ``batch`` independent bulk fields (B, N, N),
   the worlds spread over numba's threads (both cores), aggregate cell-updates/s;
-- the fraction of the bulk workload's box cells whose edges the kernel actually evaluated
-  (rows known to move nothing are skipped; results are unchanged by the skip);
 - the plain-numpy reference relaxation on the same bulk workload;
 - scoops/s: sequential episodes (each scoop mutates its world), candidate evaluation
   (``World.copy()`` + scoop from one pre-action state), and sequential episodes in several
@@ -222,8 +221,10 @@ def measure(
     _relax_batch_once(cfg, hb[:1], sb[:1])  # compile / warm the threads
     batched = _repeat(seconds, lambda: _relax_batch_once(cfg, hb, sb), min_runs=3)
     n = cfg.world.cell_count
-    src, dst = tuple(np.random.default_rng(0).random((2, n, n))), (np.empty((n, n)), np.empty((n, n)))
-    ceiling = max(_repeat(min(seconds, 1.0), lambda: _memcpy_once(dst, src), min_runs=5))
+    src64 = tuple(np.random.default_rng(0).random((2, n, n)))
+    src32 = tuple((a * 2**20).astype(np.int32) for a in src64)  # the kernel's fixed-point quanta
+    ceiling, ceiling64 = (max(_repeat(min(seconds, 1.0), lambda s=src, d=tuple(np.empty_like(a) for a in src):
+                                      _memcpy_once(d, s), min_runs=5)) for src in (src32, src64))
     h = h0.copy()
     t = time.perf_counter()
     st, _ = P.relax_numpy_reference(h, s, 35.0, cfg.world.cell_size_m, None, cfg.relax.flux_gain, cfg.relax.tol_m,
@@ -241,8 +242,9 @@ def measure(
         "relax_batch_size": batch,
         "relax_batch_threads": numba.get_num_threads(),
         "relax_batched_fraction_of_memcpy_ceiling": max(batched) / ceiling,
-        "relax_bulk_cells_evaluated_fraction": st_bulk.cells_evaluated / max(st_bulk.cell_updates, 1),
+        "relax_bulk_sweeps": st_bulk.sweeps,
         "memcpy_ceiling_cell_updates_per_s": ceiling,
+        "memcpy_f64_cell_updates_per_s": ceiling64,
         "relax_fraction_of_memcpy_ceiling": best / ceiling,
         "numpy_reference_cell_updates_per_s": numpy_rate,
         "numba_speedup_over_numpy": best / numpy_rate,

@@ -4,7 +4,8 @@ State (see ``world.py``): surface ``height_m`` and hard ``support_m`` elevation,
 (N, N) float64 indexed ``[row = y, col = x]``; cell (r, c) has its centre at
 x = (c + 0.5) * cell, y = (r + 0.5) * cell. Material above the support is movable; the
 support is never cut and never moves. Heights are float64 so volume sums (sum of
-heights x cell area) are exact to round-off.
+heights x cell area) are exact to round-off; relaxation moves whole height quanta
+(``QUANTUM_M`` = 2^-20 m, fixed point), so it conserves volume exactly by construction.
 
 One scoop, in order (each stage a private function called by ``scoop``):
 
@@ -25,14 +26,20 @@ One scoop, in order (each stage a private function called by ``scoop``):
    back, loosened, over the last ``spill_length_m`` of the footprint.
 4. ``_relax`` - volume-conserving critical-slope relaxation (sandpile CA): an edge whose drop
    exceeds the critical drop cell * tan(repose) by more than ``tol_m`` moves ``flux_gain`` / 2
-   of the excess (gain 1 levels the pair exactly to critical), at most the movable material
-   above the support of the higher cell, as one antisymmetric flux. Gauss-Seidel over four
-   disjoint edge classes (y-edges of even / odd rows, x-edges of even / odd columns), in
-   symmetric order (forward on odd sweeps, reversed on even ones); each class is in-place
-   and vectorizable. The box re-fits every sweep to the cells changed in the last one plus
-   one cell, so work follows the avalanche and stops when a sweep moves nothing (median ~12
-   sweeps per scoop). Cells moved by more than ``loosen_threshold_m`` become loosened. Open
-   world boundary: a ghost ring at ``floor_m`` absorbs what flows out (``left_world_m3``).
+   of the excess (gain 1 levels the pair to critical), at most the movable material above the
+   support of the higher cell, as one antisymmetric flux. Fixed point: the region being relaxed
+   is quantized to int32 multiples of ``QUANTUM_M`` (about 1 um) above the floor, fluxes are
+   whole quanta, and each changed cell finally gets h + (quanta gained) x QUANTUM_M, so the
+   volume changes by exactly what left the world (to round-off) and slopes end within ``tol_m``
+   + 2 quanta of critical. Gauss-Seidel over four disjoint edge classes (y-edges of even / odd
+   rows, x-edges of even / odd columns), in symmetric order (forward on odd sweeps, reversed on
+   even ones). The region is stored as four (row parity, column parity) blocks, so each class
+   pairs two blocks at a fixed offset: one contiguous, in-place, 8-lane vectorized run per
+   block row, or per block when the box spans the region. The box re-fits every sweep to the
+   cells whose height changed in the last one plus one cell, so work follows the avalanche and
+   stops when a sweep changes nothing (median ~10 sweeps per scoop). Cells moved by more than
+   ``loosen_threshold_m`` become loosened. Open world boundary: a ghost ring at ``floor_m``
+   absorbs what flows out (``left_world_m3``).
 5. ``_measure`` - outcomes r = [V, F, q, R] from the simulated state: V the bucket
    volume, F the peak over stations of cutting + load force (and the final load with the
    dynamic weight of failed material), q the net volume that crossed into the footprint
@@ -69,7 +76,7 @@ TRAVEL_MAX_M = 5.0  # paper App. A.1 action normalizer
 DEPTH_MAX_M = 1.2  # paper App. A.1 action normalizer
 SPEED_MAX_MPS = 2.5  # paper App. A.1 action normalizer
 
-_REGION_MARGIN = 3  # cells around the relaxation box copied into the kernel's split layout
+_REGION_MARGIN = 3  # cells around the relaxation box quantized into the kernel's block layout
 
 FOOTPRINT = 1  # label bit: cell swept by the bucket
 LIP = 2  # label bit: footprint cell of the spill zone at the end of the sweep
@@ -134,9 +141,6 @@ class RelaxStats:
     """Volume that flowed out across the world boundary [m3]."""
     changed_box: tuple[int, int, int, int]
     """(r0, r1, c0, c1) half-open bounding box of all cells that changed; empty if r1 <= r0."""
-    cells_evaluated: int = -1
-    """Cells whose edges the compiled kernel actually evaluated, summed over sweeps (<= ``cell_updates``:
-    edge rows known to move nothing are skipped); -1 where not tracked (numpy reference) [-]."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -202,266 +206,236 @@ class ScoopResult:
 
 
 # --------------------------------------------------------------------------------------
-# relaxation kernels
+# relaxation kernels (fixed point)
 # --------------------------------------------------------------------------------------
 
-
-@njit(cache=True, inline="always")
-def _edges(xa, xb, sa_, sb_, fb, crit, half_gain, tol):
-    """Topple the disjoint edges (xa[k], xb[k]) in place (contiguous views); fb[k] = flux; count toppled.
-
-    The higher cell gives ``half_gain`` x (excess drop), at most its movable material, if the
-    excess exceeds ``tol``; the clamps keep both cells on or above their supports (they bind
-    only by round-off, when the whole movable layer leaves). Written so LLVM vectorizes it:
-    views (non-negative indices), no float reduction (an int count instead)."""
-    cnt = 0
-    for k in range(xa.shape[0]):
-        a = xa[k]
-        b = xb[k]
-        sa = sa_[k]
-        sb = sb_[k]
-        d = a - b
-        ex = abs(d) - crit
-        pos = d > 0.0
-        mov = (a - sa) if pos else (b - sb)
-        f = min(half_gain * ex, mov)
-        f = f if ex > tol else 0.0
-        f = max(f, 0.0)
-        fs = f if pos else -f
-        xa[k] = max(a - fs, sa)
-        xb[k] = max(b + fs, sb)
-        fb[k] = f
-        cnt += f > 0.0
-    return cnt
+QUANTUM_M = 2.0**-20
+"""Height unit of the relaxation [m] (about 0.95 um): heights relax as int32 multiples of it."""
+_PER_M = 2.0**20
+_LIMIT_Q = 1 << 29  # |height - floor| < 512 m: every height difference (ghosts included) fits in int32
+_GHOST = 1 << 30  # height = support of padding cells, so no edge touching one moves anything
 
 
 @njit(cache=True, inline="always")
-def _edge_run(hs, ss, ia, ib, m, fb, col, dx, box, crit, half_gain, tol):
-    """Topple the edges (hs[ia + k], hs[ib + k]), k < m, of the flat split arrays; widen ``box``.
-
-    Edge k joins the cells of columns col + 2k and col + 2k + dx. If any toppled, only the
-    columns outside the sweep's running column range box[2:4] are scanned (from the ends),
-    so tracking the changed box costs one store per edge. Returns the count toppled."""
-    if m <= 0:
-        return 0
-    cnt = _edges(hs[ia : ia + m], hs[ib : ib + m], ss[ia : ia + m], ss[ib : ib + m], fb[:m], crit, half_gain, tol)
-    if cnt > 0:
-        for k in range(m):
-            if col + 2 * k >= box[2]:
-                break
-            if fb[k] > 0.0:
-                box[2] = col + 2 * k
-                break
-        for k in range(m - 1, -1, -1):
-            if col + 2 * k + dx <= box[3]:
-                break
-            if fb[k] > 0.0:
-                box[3] = col + 2 * k + dx
-                break
-    return cnt
+def _quanta(h, s, floor_m):
+    """(height, support) quanta of one cell: height rounded to the nearest quantum above ``floor_m``;
+    support = height - the whole quanta of movable material (floor), so it never rises above s."""
+    q = math.floor((h - floor_m) * _PER_M + 0.5)
+    return q, q - math.floor((h - s) * _PER_M)
 
 
-# per region row bookkeeping of the skip rule (``_relax_kernel``): columns of ``rs``
-_STAMP, _EVX, _XC0, _XC1, _EVY, _YC0, _YC1 = 0, 1, 2, 3, 4, 5, 6
-
-
-@njit(cache=True)
-def _row_state(rows):
-    """(rows, 7) int64: stamp 0 (last topple touching the row), evaluation clocks -1 (never evaluated)."""
-    rs = np.zeros((rows, 7), np.int64)
-    rs[:, _EVX] = -1
-    rs[:, _EVY] = -1
-    return rs
+# The flux of an excess drop of ex quanta is trunc(float32(half_gain) x float32(ex)) quanta: ex >> 1
+# at gain 1 for any drop under 16 m (float32 holds such integers exactly), and one int32-wide
+# vector multiply for other gains. The numpy reference computes the same float32 product.
 
 
 @njit(cache=True, inline="always")
-def _y_block(hs, ss, fb, box, rs, ck, r0, r1, c0, c1, first, R0, C0, W, crit, half_gain, tol):
-    """Both y-edge classes of the box, rows of parity ``first`` first; widens the changed ``box``.
+def _edges(hs, ss, ia, ib, m, crit_q, tol_q, half_gain):
+    """Topple the m disjoint edges (hs[ia + k], hs[ib + k]) of the int32 block arrays in place.
 
-    Each region row is [E | O]: E[j] is column C0 + 2j, O[j] is column C0 + 2j + 1; a y-edge
-    row pairs E with E and O with O of rows r and r + 1. Fused in one pass over the rows: at
-    each row r of parity ``first`` the first-class edge row (r, r + 1) is toppled, then the
-    second-class edge row (r - 1, r), whose cells the first class has then finished with;
-    this equals running the two classes one after the other. An edge row is skipped when it
-    is known to move nothing (``_relax_kernel``: skip rule)."""
-    we = (W + 1) >> 1
-    e0, e1 = (c0 - C0 + 1) >> 1, (c1 - C0 + 1) >> 1
-    o0, o1 = (c0 - C0) >> 1, (c1 - C0) >> 1
-    for r in range(r0 + ((r0 + first) & 1), r1, 2):
-        for second in range(2):
-            rr = r - second
-            if rr < r0 or rr + 1 >= r1:
-                continue
-            i = rr - R0
-            ev = rs[i, _EVY]
-            if rs[i, _STAMP] < ev and rs[i + 1, _STAMP] < ev and c0 >= rs[i, _YC0] and c1 <= rs[i, _YC1]:
-                continue
-            ck[0] += 1
-            rs[i, _EVY], rs[i, _YC0], rs[i, _YC1] = ck[0], c0, c1
-            ck[1] += c1 - c0
-            a, b = (rr - R0) * W, (rr + 1 - R0) * W
-            n1 = _edge_run(hs, ss, a + e0, b + e0, e1 - e0, fb, C0 + 2 * e0, 0, box, crit, half_gain, tol)
-            n1 += _edge_run(hs, ss, a + we + o0, b + we + o0, o1 - o0, fb, C0 + 2 * o0 + 1, 0, box, crit, half_gain,
-                            tol)
-            if n1 > 0:
-                box[0], box[1] = min(box[0], rr), max(box[1], rr + 1)
-                rs[i, _STAMP] = rs[i + 1, _STAMP] = ck[0]
+    The higher cell gives ``_flux_quanta`` of the excess drop, at most its movable quanta, if the
+    excess exceeds ``tol``: integers, so every flux is exactly antisymmetric and no cell goes below
+    its support. Unsigned indices (no wraparound test), int32 arithmetic and no conditional load
+    keep the loop vectorized 8 lanes wide."""
+    ua = np.uint64(ia)
+    ub = np.uint64(ib)
+    crit = np.int32(crit_q)  # int32 operands throughout, or numba widens the lanes to int64
+    tol = np.int32(tol_q)
+    hg32 = np.float32(half_gain)
+    for kk in range(np.uint64(m)):
+        k = np.uint64(kk)
+        a = hs[ua + k]
+        b = hs[ub + k]
+        sa = ss[ua + k]  # loaded unconditionally: a load under a condition stops vectorization
+        sb = ss[ub + k]
+        d = np.int32(a - b)
+        pos = d > 0
+        ex = np.int32(np.int32(abs(d)) - crit)
+        mov = np.int32(a - sa) if pos else np.int32(b - sb)
+        f = min(np.int32(hg32 * np.float32(ex)), mov)  # >= 0 where ex > tol (mov >= 0 by invariant)
+        f = f if ex > tol else np.int32(0)
+        fs = f if pos else np.int32(-f)
+        hs[ua + k] = np.int32(a - fs)
+        hs[ub + k] = np.int32(b + fs)
 
 
 @njit(cache=True, inline="always")
-def _x_block(hs, ss, fb, box, rs, ck, r0, r1, c0, c1, first_odd, R0, C0, W, crit, half_gain, tol):
-    """Both x-edge classes of the box, the ``first_odd`` class first, row by row (rows are independent).
+def _class_pass(hs, ss, cls, r0, r1, c0, c1, R0, C0, W, nrb, L, crit, tol, half_gain):
+    """One edge class over the box [r0, r1) x [c0, c1) (edges with both cells in it), in place.
 
-    Edges (c, c + 1) pair E[j] with O[j] for even c and O[j] with E[j + 1] for odd c. A row is
-    skipped when it is known to move nothing (``_relax_kernel``: skip rule)."""
-    we = (W + 1) >> 1
-    jo0, jo1 = (c0 - C0) >> 1, (c1 - C0 - 1) >> 1
-    je0, je1 = (c0 - C0 + 1) >> 1, (c1 - C0) >> 1
-    for r in range(r0, r1):
-        i = r - R0
-        if rs[i, _STAMP] < rs[i, _EVX] and c0 >= rs[i, _XC0] and c1 <= rs[i, _XC1]:
+    Block (pr, pc) (row, column parity) holds cell (R0 + 2k + pr, C0 + 2j + pc) at
+    (2 pr + pc) * nrb * L + k * L + j. Classes: 0 y-edges (2k, 2k + 1), 1 y-edges (2k + 1, 2k + 2),
+    2 x-edges (2j, 2j + 1), 3 x-edges (2j + 1, 2j + 2) (local, = absolute parity). Each class pairs
+    two blocks at a fixed offset, so each block row is one contiguous run; when the box spans the
+    region's columns, the rows join into one run (padding pairs move nothing)."""
+    bsz = nrb * L
+    full = c0 == C0 and c1 == C0 + W
+    for half in range(2):
+        if cls < 2:
+            pc = half
+            blk_a, blk_b = (pc, 2 + pc) if cls == 0 else (2 + pc, pc)
+            dk, dj = (0, 0) if cls == 0 else (1, 0)
+            k0, k1 = ((r0 - R0 + 1) >> 1, (r1 - R0) >> 1) if cls == 0 else ((r0 - R0) >> 1, (r1 - R0 - 1) >> 1)
+            j0, j1 = (c0 - C0 - pc + 1) >> 1, (c1 - C0 - pc + 1) >> 1
+        else:
+            pr = half
+            blk_a, blk_b = (2 * pr, 2 * pr + 1) if cls == 2 else (2 * pr + 1, 2 * pr)
+            dk, dj = (0, 0) if cls == 2 else (0, 1)
+            k0, k1 = (r0 - R0 - pr + 1) >> 1, (r1 - R0 - pr + 1) >> 1
+            j0, j1 = ((c0 - C0 + 1) >> 1, (c1 - C0) >> 1) if cls == 2 else ((c0 - C0) >> 1, (c1 - C0 - 1) >> 1)
+        if k1 <= k0 or j1 <= j0:
             continue
-        ck[0] += 1
-        rs[i, _EVX], rs[i, _XC0], rs[i, _XC1] = ck[0], c0, c1
-        ck[1] += c1 - c0
-        a = (r - R0) * W
-        n1 = 0
-        for t in range(2):
-            odd = first_odd if t == 0 else not first_odd
-            if odd:
-                n1 += _edge_run(hs, ss, a + we + jo0, a + 1 + jo0, jo1 - jo0, fb, C0 + 2 * jo0 + 1, 1, box, crit,
-                                half_gain, tol)
-            else:
-                n1 += _edge_run(hs, ss, a + je0, a + we + je0, je1 - je0, fb, C0 + 2 * je0, 1, box, crit, half_gain,
-                                tol)
-        if n1 > 0:
-            box[0], box[1] = min(box[0], r), max(box[1], r)
-            rs[i, _STAMP] = ck[0]
+        a0 = blk_a * bsz
+        b0 = blk_b * bsz + dk * L + dj
+        if full:
+            _edges(hs, ss, a0 + k0 * L, b0 + k0 * L, (k1 - k0) * L - dj, crit, tol, half_gain)
+        else:
+            for k in range(k0, k1):
+                _edges(hs, ss, a0 + k * L + j0, b0 + k * L + j0, j1 - j0, crit, tol, half_gain)
+
+
+@njit(cache=True, inline="always")
+def _at(r, c, R0, C0, nrb, L):
+    """Block-array index of cell (r, c) (``_class_pass``)."""
+    return (2 * ((r - R0) & 1) + ((c - C0) & 1)) * nrb * L + ((r - R0) >> 1) * L + ((c - C0) >> 1)
 
 
 @njit(cache=True)
-def _sink_pass(hs, ss, r0, r1, c0, c1, nr, nc, R0, C0, W, crit, half_gain, tol, floor_m):
-    """Open boundary: a ghost ring at ``floor_m`` absorbs what topples out of the box's world-edge cells.
+def _split(h, s, floor_m, R0, R1, C0, C1):
+    """Quantize rows [R0, R1) x columns [C0, C1) into the four parity blocks (``_class_pass``).
 
-    Sides in the order top, bottom, left, right. Returns (outflow height sum m, changed box)."""
+    Returns (hs, ss, nrb, L): int32 height and support quanta, padding cells at ``_GHOST``."""
+    nrb, L = (R1 - R0 + 1) >> 1, (((C1 - C0 + 1) >> 1) + 8) & ~7  # >= 1 padding column; whole vectors
+    hs = np.full(4 * nrb * L, _GHOST, np.int32)
+    ss = np.full(4 * nrb * L, _GHOST, np.int32)
+    for r in range(R0, R1):
+        for c in range(C0, C1):
+            q, sq = _quanta(h[r, c], s[r, c], floor_m)
+            if abs(q) >= _LIMIT_Q:
+                raise ValueError("relax: a height is 512 m or more from floor_m (fixed-point range); "
+                                 "shift the heights or floor_m")
+            i = _at(r, c, R0, C0, nrb, L)
+            hs[i], ss[i] = q, sq
+    return hs, ss, nrb, L
+
+
+@njit(cache=True, inline="always")
+def _sink_run(hs, ss, i0, stride, n, crit, tol, half_gain):
+    """Drain the n cells hs[i0 + k stride] into the ghost ring at the floor (quantum 0); outflow quanta."""
+    hg32 = np.float32(half_gain)
+    left = 0
+    for k in range(n):
+        i = np.uint64(i0 + k * stride)
+        a = hs[i]
+        ex = a - crit
+        f = min(np.int32(hg32 * np.float32(ex)), np.int32(a - ss[i]))
+        f = f if ex > tol else np.int32(0)
+        hs[i] = np.int32(a - f)
+        left += f
+    return left
+
+
+@njit(cache=True)
+def _sink_pass(hs, ss, r0, r1, c0, c1, nr, nc, R0, C0, nrb, L, crit, tol, half_gain):
+    """Open boundary: a ghost ring at the floor absorbs what topples out of the box's world-edge
+    cells, sides in the order top, bottom, left, right (each side's cells in one pass; a corner
+    drains twice). Returns the outflow quanta."""
+    left = 0
+    for side in range(4):
+        if side < 2 and ((side == 0 and r0 == 0) or (side == 1 and r1 == nr)):
+            r = 0 if side == 0 else nr - 1
+            for pc in range(2):  # the row's even, then odd columns: contiguous in their blocks
+                j0, j1 = (c0 - C0 - pc + 1) >> 1, (c1 - C0 - pc + 1) >> 1
+                if j1 > j0:
+                    i0 = _at(r, C0 + 2 * j0 + pc, R0, C0, nrb, L)
+                    left += _sink_run(hs, ss, i0, 1, j1 - j0, crit, tol, half_gain)
+        elif (side == 2 and c0 == 0) or (side == 3 and c1 == nc):
+            c = 0 if side == 2 else nc - 1
+            for pr in range(2):  # the column's even, then odd rows: stride L in their blocks
+                k0, k1 = (r0 - R0 - pr + 1) >> 1, (r1 - R0 - pr + 1) >> 1
+                if k1 > k0:
+                    i0 = _at(R0 + 2 * k0 + pr, c, R0, C0, nrb, L)
+                    left += _sink_run(hs, ss, i0, L, k1 - k0, crit, tol, half_gain)
+    return left
+
+
+@njit(cache=True)
+def _changed(hs, prev, col, k0, k1, R0, C0, nrb, L):
+    """Bounding box (r0, r1, c0, c1) inclusive of the cells whose quanta differ from ``prev`` in block
+    rows [k0, k1) (r1 = -1 if none), and ``prev`` updated to ``hs`` there. ``col`` (2 L,) int32 scratch."""
     big = 1 << 30
     cr0, cr1, cc0, cc1 = big, -1, big, -1
-    we = (W + 1) >> 1
-    left = 0.0
-    for side in range(4):
-        if side == 0 and r0 == 0:
-            n_cells, fixed = c1 - c0, 0
-        elif side == 1 and r1 == nr:
-            n_cells, fixed = c1 - c0, nr - 1
-        elif side == 2 and c0 == 0:
-            n_cells, fixed = r1 - r0, 0
-        elif side == 3 and c1 == nc:
-            n_cells, fixed = r1 - r0, nc - 1
-        else:
-            continue
-        for i in range(n_cells):
-            r, c = (fixed, c0 + i) if side < 2 else (r0 + i, fixed)
-            idx = (r - R0) * W + ((c - C0) >> 1) + (we if (c - C0) & 1 else 0)
-            a = hs[idx]
-            sa = ss[idx]
-            ex = (a - floor_m) - crit
-            f = min(half_gain * ex, a - sa)
-            f = f if ex > tol else 0.0
-            f = max(f, 0.0)
-            if f > 0.0:
-                hs[idx] = max(a - f, sa)
-                left += f
-                cr0, cr1, cc0, cc1 = min(cr0, r), max(cr1, r), min(cc0, c), max(cc1, c)
-    return left, (cr0, cr1, cc0, cc1)
+    col[:] = 0
+    for blk in range(4):
+        pr, pc = blk >> 1, blk & 1
+        cb = np.uint64(pc * L)
+        for k in range(k0, k1):
+            base = np.uint64(blk * nrb * L + k * L)
+            acc = np.int32(0)
+            for jj in range(np.uint64(L)):
+                j = np.uint64(jj)
+                v = hs[base + j]
+                x = np.int32(v ^ prev[base + j])
+                prev[base + j] = v
+                acc = np.int32(acc | x)
+                col[cb + j] = np.int32(col[cb + j] | x)
+            if acc != 0:
+                r = R0 + 2 * k + pr
+                cr0, cr1 = min(cr0, r), max(cr1, r)
+    for pc in range(2):
+        for j in range(L):
+            if col[pc * L + j] != 0:
+                cc0 = min(cc0, C0 + 2 * j + pc)
+                break
+        for j in range(L - 1, -1, -1):
+            if col[pc * L + j] != 0:
+                cc1 = max(cc1, C0 + 2 * j + pc)
+                break
+    return cr0, cr1, cc0, cc1
 
 
 @njit(cache=True)
-def _to_split(src, dst, r0, r1, R0, C0, W):
-    """Copy rows [r0, r1) of src[:, C0:C0 + W] into the split region rows [E | O] (E = even, O = odd columns)."""
-    we = (W + 1) >> 1
-    for r in range(r0, r1):
-        row = src[r]
-        out = dst[(r - R0) * W : (r - R0 + 1) * W]
-        for k in range(W >> 1):
-            out[k] = row[C0 + 2 * k]
-            out[we + k] = row[C0 + 2 * k + 1]
-        if W & 1:
-            out[we - 1] = row[C0 + W - 1]
-
-
-@njit(cache=True)
-def _from_split(dst, src, r0, r1, R0, C0, W):
-    """Inverse of ``_to_split`` for rows [r0, r1)."""
-    we = (W + 1) >> 1
-    for r in range(r0, r1):
-        row = dst[r]
-        inp = src[(r - R0) * W : (r - R0 + 1) * W]
-        for k in range(W >> 1):
-            row[C0 + 2 * k] = inp[k]
-            row[C0 + 2 * k + 1] = inp[we + k]
-        if W & 1:
-            row[C0 + W - 1] = inp[we - 1]
-
-
-@njit(cache=True, fastmath={"nnan", "ninf"})  # finite inputs: exact; lets LLVM use min/max instructions
 def _relax_kernel(h, s, crit, half_gain, tol, r0, r1, c0, c1, max_sweeps, floor_m, margin):
     """Relax ``h`` in place from the box [r0, r1) x [c0, c1), re-fitting the box every sweep.
 
-    Work runs on a copy of a region (box + ``margin``, regrown when the box reaches its edge)
-    with each row stored as [even columns | odd columns], so all four edge classes are
-    contiguous, in-place pairs: y-edges pair a row with the next; x-edges (c, c + 1) pair
-    E[k] with O[k] for even c and O[k] with E[k + 1] for odd c (column parity is absolute;
-    the region starts on an even column). Only edges with both cells in the box are touched,
-    so the region is a storage window and results do not depend on ``margin``. Skip rule: an
-    edge's update is a function of its two cells only, so an edge row whose last evaluation
-    moved nothing, over a column range covering the current one, and none of whose cells has
-    changed since (per-row clocks ``rs``) would move nothing again; it is skipped, which
-    leaves every result bit-identical. Returns
-    (sweeps, cell_updates, converged, left_sum_m, ur0, ur1, uc0, uc1, cells_evaluated): cell_updates sums the
-    box area over sweeps, left_sum_m the summed outflow through the world boundary, u* the
-    half-open box of all changed cells, and cells_evaluated the cells whose edges were
-    evaluated (about half the summed widths of the x- and y-edge rows evaluated)."""
+    Fixed point: a region (box + ``margin``, regrown when the box reaches its edge) is quantized
+    to int32 multiples of QUANTUM_M above ``floor_m`` (``_split``); relaxation moves whole quanta,
+    and at the end each changed cell gets h + (quanta gained) x QUANTUM_M, so the volume changes
+    only by what left the world, to round-off. ``crit`` and ``tol`` are in quanta. Each sweep runs
+    the four edge classes (``_class_pass``) on the edges with both cells in the box, symmetric
+    order (forward on odd sweeps, reversed on even ones), then the open boundary; the next box
+    is the cells whose height changed in the sweep, dilated by one; none changed: converged.
+    Returns (sweeps, cell_updates, converged, left_quanta, ur0, ur1, uc0, uc1): cell_updates sums
+    the box area over sweeps, left_quanta the outflow through the world boundary, u* the
+    half-open box of all changed cells."""
     nr, nc = h.shape
     big = 1 << 30
     ur0, ur1, uc0, uc1 = big, -1, big, -1
     sweeps = 0
     updates = 0
-    evaluated = 0
-    left = 0.0
+    left = 0
     converged = False
     if r1 - r0 < 1 or c1 - c0 < 1:
-        return 0, 0, True, 0.0, 0, 0, 0, 0, 0
+        return 0, 0, True, 0, 0, 0, 0, 0
     grow = margin
     R0, R1 = max(0, r0 - grow), min(nr, r1 + grow)
     C0, C1 = max(0, c0 - grow), min(nc, c1 + grow)
+    R0 -= R0 & 1
     C0 -= C0 & 1
-    W = C1 - C0
-    hs = np.empty((R1 - R0) * W)
-    ss = np.empty((R1 - R0) * W)
-    fb = np.empty(W)
-    rs = _row_state(R1 - R0)
-    ck = np.zeros(2, np.int64)  # clock, summed widths of the edge rows evaluated
-    _to_split(h, hs, R0, R1, R0, C0, W)
-    _to_split(s, ss, R0, R1, R0, C0, W)
+    hs, ss, nrb, L = _split(h, s, floor_m, R0, R1, C0, C1)
+    prev = hs.copy()
+    col = np.empty(2 * L, np.int32)
     while sweeps < max_sweeps:
         sweeps += 1
         updates += (r1 - r0) * (c1 - c0)
-        box = np.array([big, -1, big, -1])  # changed rows / columns, inclusive
-        # symmetric ordering: odd sweeps y-even y-odd x-even x-odd, even sweeps the reverse
         forward = (sweeps & 1) == 1
-        for q in range(2):
-            if (q == 0) == forward:
-                _y_block(hs, ss, fb, box, rs, ck, r0, r1, c0, c1, 0 if forward else 1, R0, C0, W, crit, half_gain, tol)
-            else:
-                _x_block(hs, ss, fb, box, rs, ck, r0, r1, c0, c1, not forward, R0, C0, W, crit, half_gain, tol)
-        cr0, cr1, cc0, cc1 = box[0], box[1], box[2], box[3]
+        for q in range(4):
+            _class_pass(hs, ss, q if forward else 3 - q, r0, r1, c0, c1, R0, C0, C1 - C0, nrb, L, crit, tol,
+                        half_gain)
         if r0 == 0 or c0 == 0 or r1 == nr or c1 == nc:
-            out, sb = _sink_pass(hs, ss, r0, r1, c0, c1, nr, nc, R0, C0, W, crit, half_gain, tol, floor_m)
-            left += out
-            cr0, cr1, cc0, cc1 = min(cr0, sb[0]), max(cr1, sb[1]), min(cc0, sb[2]), max(cc1, sb[3])
-            if sb[1] >= 0:  # the rows whose boundary cells drained changed (a superset is safe)
-                ck[0] += 1
-                rs[sb[0] - R0 : sb[1] + 1 - R0, _STAMP] = ck[0]
+            left += _sink_pass(hs, ss, r0, r1, c0, c1, nr, nc, R0, C0, nrb, L, crit, tol, half_gain)
+        # prev == hs outside the box rows (nothing there changed), so only they are compared and re-synced
+        cr0, cr1, cc0, cc1 = _changed(hs, prev, col, (r0 - R0) >> 1, (r1 - R0 + 1) >> 1, R0, C0, nrb, L)
         if cr1 < 0:
             converged = True
             break
@@ -470,24 +444,26 @@ def _relax_kernel(h, s, crit, half_gain, tol, r0, r1, c0, c1, max_sweeps, floor_
         r0, r1 = max(0, cr0 - 1), min(nr, cr1 + 2)
         c0, c1 = max(0, cc0 - 1), min(nc, cc1 + 2)
         if r0 < R0 or r1 > R1 or c0 < C0 or c1 > C1:
-            # the avalanche reached the region edge: write back, double the margin, re-split
-            _from_split(h, hs, R0, R1, R0, C0, W)
+            # the avalanche reached the region edge: double the margin, re-split, carry the quanta over
             grow *= 2
+            oR0, oC0, onrb, oL, ohs = R0, C0, nrb, L, hs
             R0, R1 = max(0, min(r0, ur0) - grow), min(nr, max(r1, ur1) + grow)
             C0, C1 = max(0, min(c0, uc0) - grow), min(nc, max(c1, uc1) + grow)
+            R0 -= R0 & 1
             C0 -= C0 & 1
-            W = C1 - C0
-            hs = np.empty((R1 - R0) * W)
-            ss = np.empty((R1 - R0) * W)
-            fb = np.empty(W)
-            rs = _row_state(R1 - R0)
-            _to_split(h, hs, R0, R1, R0, C0, W)
-            _to_split(s, ss, R0, R1, R0, C0, W)
-    evaluated += ck[1] // 2
+            hs, ss, nrb, L = _split(h, s, floor_m, R0, R1, C0, C1)
+            for r in range(ur0, ur1):  # cells outside the changed box still hold their split quanta
+                for c in range(uc0, uc1):
+                    hs[_at(r, c, R0, C0, nrb, L)] = ohs[_at(r, c, oR0, oC0, onrb, oL)]
+            prev = hs.copy()
+            col = np.empty(2 * L, np.int32)
     if ur1 < 0:
-        return sweeps, updates, converged, left, 0, 0, 0, 0, evaluated
-    _from_split(h, hs, ur0, ur1, R0, C0, W)
-    return sweeps, updates, converged, left, ur0, ur1, uc0, uc1, evaluated
+        return sweeps, updates, converged, left, 0, 0, 0, 0
+    for r in range(ur0, ur1):  # h + (quanta gained) x quantum; the max binds only by round-off
+        for c in range(uc0, uc1):
+            q0, _ = _quanta(h[r, c], s[r, c], floor_m)
+            h[r, c] = max(h[r, c] + (hs[_at(r, c, R0, C0, nrb, L)] - q0) * QUANTUM_M, s[r, c])
+    return sweeps, updates, converged, left, ur0, ur1, uc0, uc1
 
 
 @njit(cache=True, parallel=True)
@@ -495,13 +471,13 @@ def _relax_batch_kernel(h, s, crit, half_gain, tol, boxes, max_sweeps, floor_m, 
     """``_relax_kernel`` on B independent worlds h[b], s[b] (B, N, N), spread over the threads (prange).
 
     Each world runs exactly the serial kernel, so results equal B separate ``relax`` calls.
-    out[b] = (sweeps, cell_updates, converged, left_sum_m, ur0, ur1, uc0, uc1, cells_evaluated) as float64."""
+    out[b] = (sweeps, cell_updates, converged, left_quanta, ur0, ur1, uc0, uc1) (int64)."""
     for b in prange(h.shape[0]):
-        sw, up, cv, lf, a0, a1, a2, a3, ev = _relax_kernel(h[b], s[b], crit[b], half_gain, tol, boxes[b, 0],
-                                                           boxes[b, 1], boxes[b, 2], boxes[b, 3], max_sweeps,
-                                                           floor_m[b], margin)
+        sw, up, cv, lf, a0, a1, a2, a3 = _relax_kernel(h[b], s[b], crit[b], half_gain, tol, boxes[b, 0],
+                                                       boxes[b, 1], boxes[b, 2], boxes[b, 3], max_sweeps,
+                                                       floor_m[b], margin)
         out[b, 0], out[b, 1], out[b, 2], out[b, 3] = sw, up, cv, lf
-        out[b, 4], out[b, 5], out[b, 6], out[b, 7], out[b, 8] = a0, a1, a2, a3, ev
+        out[b, 4], out[b, 5], out[b, 6], out[b, 7] = a0, a1, a2, a3
 
 
 def _check_field(name: str, a: np.ndarray, shape: tuple[int, ...] | None = None) -> None:
@@ -516,6 +492,12 @@ def _box(box: tuple[int, int, int, int] | None, shape: tuple[int, int]) -> tuple
         return 0, shape[0], 0, shape[1]
     r0, r1, c0, c1 = (int(v) for v in box)
     return max(0, r0), min(shape[0], r1), max(0, c0), min(shape[1], c1)
+
+
+def _relax_quanta(repose_deg: float, cell_size_m: float, tol_m: float) -> tuple[int, int]:
+    """(critical drop, tolerance) of ``repose_deg`` on ``cell_size_m`` cells, in whole quanta (nearest)."""
+    crit_m = cell_size_m * math.tan(math.radians(repose_deg))
+    return math.floor(crit_m * _PER_M + 0.5), math.floor(tol_m * _PER_M + 0.5)
 
 
 def relax(
@@ -533,19 +515,19 @@ def relax(
 
     Starts in ``box`` = (r0, r1, c0, c1) half-open (default: whole grid) and follows the
     cells that change. Cells outside the starting box must already be relaxed (the world
-    invariant between scoops) and ``height_m >= support_m`` everywhere. Compiled kernel; see the
-    module docstring for the rule."""
+    invariant between scoops) and ``height_m >= support_m`` everywhere. Compiled fixed-point
+    kernel (``QUANTUM_M``); see the module docstring for the rule."""
     _check_field("height_m", height_m)
     _check_field("support_m", support_m, height_m.shape)
     if np.any(height_m < support_m):
         raise ValueError("height_m must be >= support_m everywhere (material cannot lie below the support)")
     r0, r1, c0, c1 = _box(box, height_m.shape)
-    crit = cell_size_m * math.tan(math.radians(repose_deg))
-    out = _relax_kernel(height_m, support_m, crit, 0.5 * flux_gain, tol_m, r0, r1, c0, c1, int(max_sweeps), floor_m,
+    crit, tol = _relax_quanta(repose_deg, cell_size_m, tol_m)
+    out = _relax_kernel(height_m, support_m, crit, 0.5 * flux_gain, tol, r0, r1, c0, c1, int(max_sweeps), floor_m,
                         _REGION_MARGIN)
-    sweeps, updates, converged, left, ur0, ur1, uc0, uc1, evaluated = out
-    return RelaxStats(int(sweeps), int(updates), bool(converged), float(left) * cell_size_m**2, (ur0, ur1, uc0, uc1),
-                      int(evaluated))
+    sweeps, updates, converged, left, ur0, ur1, uc0, uc1 = out
+    return RelaxStats(int(sweeps), int(updates), bool(converged), left * QUANTUM_M * cell_size_m**2,
+                      (ur0, ur1, uc0, uc1))
 
 
 def relax_batch(
@@ -576,14 +558,16 @@ def relax_batch(
         bx = np.tile(np.array([0, nr, 0, nc], np.int64), (nb, 1))
     else:
         bx = np.array([_box(tuple(b), (nr, nc)) for b in np.asarray(boxes).reshape(nb, 4)], np.int64)
-    crit = cell_size_m * np.tan(np.radians(np.broadcast_to(np.asarray(repose_deg, np.float64), (nb,))))
+    reposes = np.broadcast_to(np.asarray(repose_deg, np.float64), (nb,))
+    crit = np.array([_relax_quanta(float(r), cell_size_m, tol_m)[0] for r in reposes], np.int64)
+    tol = _relax_quanta(45.0, cell_size_m, tol_m)[1]
     floor = np.ascontiguousarray(np.broadcast_to(np.asarray(floor_m, np.float64), (nb,)))
-    out = np.zeros((nb, 9))
-    _relax_batch_kernel(height_m, support_m, np.ascontiguousarray(crit), 0.5 * flux_gain, tol_m, bx, int(max_sweeps),
-                        floor, _REGION_MARGIN, out)
+    out = np.zeros((nb, 8), np.int64)
+    _relax_batch_kernel(height_m, support_m, crit, 0.5 * flux_gain, tol, bx, int(max_sweeps), floor, _REGION_MARGIN,
+                        out)
     area = cell_size_m**2
-    return [RelaxStats(int(o[0]), int(o[1]), bool(o[2]), float(o[3]) * area, (int(o[4]), int(o[5]), int(o[6]), int(o[7])),
-                       int(o[8])) for o in out]
+    return [RelaxStats(int(o[0]), int(o[1]), bool(o[2]), int(o[3]) * QUANTUM_M * area,
+                       (int(o[4]), int(o[5]), int(o[6]), int(o[7]))) for o in out]
 
 
 def relax_numpy_reference(
@@ -598,34 +582,31 @@ def relax_numpy_reference(
     floor_m: float = 0.0,
     ledger_mask: np.ndarray | None = None,
 ) -> tuple[RelaxStats, float]:
-    """REFERENCE ONLY (tests, benchmarks): plain-numpy relaxation with the same update rule.
+    """REFERENCE ONLY (tests, benchmarks): plain-numpy relaxation with the same fixed-point rule.
 
-    Same edge classes, order, box re-fitting and boundary as ``relax``; each class is one
-    vectorized numpy update. Returns (stats, ledger_m3) where ledger_m3 sums the signed
-    edge fluxes into the cells where ``ledger_mask`` (N, N) bool is True, edge by edge."""
+    Whole-grid int64 quanta; same edge classes, order, box re-fitting, boundary and write-back as
+    ``relax``, each class one vectorized numpy update. Returns (stats, ledger_m3) where ledger_m3
+    sums the signed edge fluxes into the cells where ``ledger_mask`` (N, N) bool is True, edge by edge."""
     _check_field("height_m", height_m)
     _check_field("support_m", support_m, height_m.shape)
     h, s = height_m, support_m
     nr, nc = h.shape
     r0, r1, c0, c1 = _box(box, h.shape)
-    crit = cell_size_m * math.tan(math.radians(repose_deg))
+    crit, tol = _relax_quanta(repose_deg, cell_size_m, tol_m)
     half_gain = 0.5 * flux_gain
+    q0 = np.floor((h - floor_m) * _PER_M + 0.5)
+    q = q0.astype(np.int64)
+    sq = (q0 - np.floor((h - s) * _PER_M)).astype(np.int64)
     w = np.zeros(h.shape) if ledger_mask is None else ledger_mask.astype(np.float64)
     ledger = 0.0
     big = 1 << 30
     ur0, ur1, uc0, uc1 = big, -1, big, -1
-    sweeps = updates = 0
-    left = 0.0
+    sweeps = updates = left = 0
     converged = False
 
-    def topple(a, b, sa, sb):
-        d = a - b
-        ex = np.abs(d) - crit
-        pos = d > 0.0
-        f = np.minimum(half_gain * ex, np.where(pos, a - sa, b - sb))
-        f = np.maximum(np.where(ex > tol_m, f, 0.0), 0.0)
-        fs = np.where(pos, f, -f)
-        return np.maximum(a - fs, sa), np.maximum(b + fs, sb), f > 0.0, fs
+    def flux(ex, mov):
+        g = np.trunc(np.float32(half_gain) * ex.astype(np.float32)).astype(np.int64)
+        return np.where(ex > tol, np.maximum(np.minimum(g, mov), 0), 0)
 
     while sweeps < max_sweeps:
         if r1 - r0 < 1 or c1 - c0 < 1:
@@ -633,9 +614,9 @@ def relax_numpy_reference(
             break
         sweeps += 1
         updates += (r1 - r0) * (c1 - c0)
-        chg = np.zeros(h.shape, bool)
-        for q in range(4):
-            k = q if (sweeps & 1) == 1 else 3 - q
+        prev = q.copy()
+        for k_ in range(4):
+            k = k_ if (sweeps & 1) == 1 else 3 - k_
             if k < 2:
                 start = r0 + ((r0 + k) & 1)
                 m = len(range(start, r1 - 1, 2))
@@ -650,26 +631,25 @@ def relax_numpy_reference(
                     continue
                 ia = (slice(r0, r1), slice(cs, cs + 2 * m, 2))
                 ib = (slice(r0, r1), slice(cs + 1, cs + 1 + 2 * m, 2))
-            na, nb, act, f_ab = topple(h[ia], h[ib], s[ia], s[ib])
-            h[ia], h[ib] = na, nb
-            chg[ia] |= act
-            chg[ib] |= act
-            ledger += float(np.sum(f_ab * (w[ib] - w[ia])))
+            a, b = q[ia], q[ib]
+            d = a - b
+            pos = d > 0
+            f = flux(np.abs(d) - crit, np.where(pos, a - sq[ia], b - sq[ib]))
+            fs = np.where(pos, f, -f)
+            q[ia], q[ib] = a - fs, b + fs
+            ledger += float(np.sum(fs * (w[ib] - w[ia])))
         if r0 == 0 or c0 == 0 or r1 == nr or c1 == nc:
             sides = ((r0 == 0, (0, slice(c0, c1))), (r1 == nr, (nr - 1, slice(c0, c1))),
                      (c0 == 0, (slice(r0, r1), 0)), (c1 == nc, (slice(r0, r1), nc - 1)))
             for on, idx in sides:
                 if not on:
                     continue
-                a, sa = h[idx], s[idx]
-                ex = (a - floor_m) - crit
-                f = np.maximum(np.where(ex > tol_m, np.minimum(half_gain * ex, a - sa), 0.0), 0.0)
-                act = f > 0.0
-                h[idx] = np.where(act, np.maximum(a - f, sa), a)
-                left += float(np.sum(f))
+                a = q[idx]
+                f = flux(a - crit, a - sq[idx])
+                q[idx] = a - f
+                left += int(np.sum(f))
                 ledger -= float(np.sum(f * w[idx]))
-                chg[idx] |= act
-        rows, cols = np.nonzero(chg)
+        rows, cols = np.nonzero(q != prev)
         if rows.size == 0:
             converged = True
             break
@@ -679,13 +659,16 @@ def relax_numpy_reference(
         c0, c1 = max(0, cc0 - 1), min(nc, cc1 + 2)
     if ur1 < 0:
         ur0, ur1, uc0, uc1 = 0, 0, 0, 0
+    h[:] = np.maximum(h + (q - q0.astype(np.int64)) * QUANTUM_M, s)
     area = cell_size_m**2
-    stats = RelaxStats(int(sweeps), int(updates), bool(converged), left * area, (int(ur0), int(ur1), int(uc0), int(uc1)))
-    return stats, ledger * area
+    stats = RelaxStats(int(sweeps), int(updates), bool(converged), left * QUANTUM_M * area,
+                       (int(ur0), int(ur1), int(uc0), int(uc1)))
+    return stats, ledger * QUANTUM_M * area
 
 
 def max_excess_m(height_m: np.ndarray, support_m: np.ndarray, repose_deg: float, cell_size_m: float) -> float:
-    """Largest drop above the critical drop over all edges whose higher cell has movable material [m]."""
+    """Largest drop above the critical drop over all edges whose higher cell has at least one height
+    quantum (``QUANTUM_M``) of movable material [m]; relaxation leaves it at most ``tol_m`` + 2 quanta."""
     crit = cell_size_m * math.tan(math.radians(repose_deg))
     worst = -np.inf
     for a, b, sa, sb in (
@@ -693,7 +676,7 @@ def max_excess_m(height_m: np.ndarray, support_m: np.ndarray, repose_deg: float,
         (height_m[:, :-1], height_m[:, 1:], support_m[:, :-1], support_m[:, 1:]),
     ):
         d = a - b
-        movable = np.where(d > 0, a - sa, b - sb) > 0
+        movable = np.where(d > 0, a - sa, b - sb) >= QUANTUM_M
         ex = np.abs(d) - crit
         if np.any(movable):
             worst = max(worst, float(ex[movable].max()))
@@ -1125,19 +1108,19 @@ def _relax(world: World, cut: _Cut, fail: _Fail, cfg: MiniSlopeConfig) -> _Relax
     mg = cfg.failure.margin_cells
     loose_box = (max(0, fr0 - mg), min(n, fr1 + mg), max(0, fc0 - mg), min(n, fc1 + mg))
     rc = cfg.relax
-    crit = world.cell_size_m * math.tan(math.radians(world.material.repose_deg))
+    crit, tol = _relax_quanta(world.material.repose_deg, world.cell_size_m, rc.tol_m)
     h = world.height_m
     # the volume change of the labelled regions is the net edge-flux ledger (antisymmetric fluxes telescope)
     fp0, crop0 = _region_sums(h, cut.labels, *cut.label_box)
     lr0, lr1, lc0, lc1 = loose_box
     before = h[lr0:lr1, lc0:lc1].copy()
-    out = _relax_kernel(h, world.support_m, crit, 0.5 * rc.flux_gain, rc.tol_m, r0, r1, c0, c1, rc.max_sweeps,
+    out = _relax_kernel(h, world.support_m, crit, 0.5 * rc.flux_gain, tol, r0, r1, c0, c1, rc.max_sweeps,
                         world.floor_m, _REGION_MARGIN)
     _mark_loosened(h, before, lr0, lc0, world.loosened, cfg.material.loosen_threshold_m)
     fp1, crop1 = _region_sums(h, cut.labels, *cut.label_box)
-    sweeps, updates, converged, left, ur0, ur1, uc0, uc1, evaluated = out
+    sweeps, updates, converged, left, ur0, ur1, uc0, uc1 = out
     a = world.cell_size_m**2
-    stats = RelaxStats(sweeps, updates, converged, left * a, (ur0, ur1, uc0, uc1), evaluated)
+    stats = RelaxStats(sweeps, updates, converged, left * QUANTUM_M * a, (ur0, ur1, uc0, uc1))
     return _Relax(stats, (fp1 - fp0) * a, (crop1 - crop0) * a)
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from pbdata.generators.minislope import (
+    QUANTUM_M,
     Action,
     MiniSlopeConfig,
     ScanWindow,
@@ -84,10 +85,10 @@ def test_relaxation_leaves_no_supercritical_slope(worlds):
     tol = CFG.relax.tol_m
     for i, base in enumerate(worlds):
         w = base.copy()
-        assert max_excess_m(w.height_m, w.support_m, w.material.repose_deg, w.cell_size_m) <= tol + 1e-12
+        assert max_excess_m(w.height_m, w.support_m, w.material.repose_deg, w.cell_size_m) <= tol + 2 * QUANTUM_M
         for _, res in _episode(w, 200 + i, 8):
             assert res.relax.converged
-            assert max_excess_m(w.height_m, w.support_m, w.material.repose_deg, w.cell_size_m) <= tol + 1e-12
+            assert max_excess_m(w.height_m, w.support_m, w.material.repose_deg, w.cell_size_m) <= tol + 2 * QUANTUM_M
 
 
 def test_support_is_never_cut_below_and_never_moves(worlds):
@@ -147,13 +148,33 @@ def test_numba_kernel_equals_numpy_reference(worlds):
     # the same kind of field started from a small box: the avalanche outgrows the kernel's region
     h = rng.random((40, 40)) * 2.0
     cases.append((h, h - rng.random((40, 40)) * 0.7, 36.0, (18, 22, 17, 23)))
-    for h0, s, repose, box in cases:
+    # an odd-sized field, a partial flux (gain < 1) and a floor above zero
+    h = rng.random((37, 43)) * 2.0 + 1.0
+    cases.append((h, h - rng.random((37, 43)) * 0.7, 34.0, (3, 30, 9, 40), 0.6, 0.5))
+    for h0, s, repose, box, *gain_floor in cases:
+        gain, floor = gain_floor or (1.0, 0.0)
         h1, h2 = h0.copy(), h0.copy()
-        st1 = relax(h1, s, repose, 0.25, box, 1.0, 1e-4, 100000, 0.0)
-        st2, _ = relax_numpy_reference(h2, s, repose, 0.25, box, 1.0, 1e-4, 100000, 0.0)
+        st1 = relax(h1, s, repose, 0.25, box, gain, 1e-4, 100000, floor)
+        st2, _ = relax_numpy_reference(h2, s, repose, 0.25, box, gain, 1e-4, 100000, floor)
         assert np.array_equal(h1, h2)
         assert (st1.sweeps, st1.converged, st1.changed_box) == (st2.sweeps, st2.converged, st2.changed_box)
         assert st1.left_world_m3 == pytest.approx(st2.left_world_m3, rel=1e-12, abs=1e-15)
+
+
+def test_relaxation_moves_whole_quanta_and_conserves_volume():
+    """Fixed point: every cell changes by a whole number of height quanta, and the volume changes by
+    exactly what left the world (to round-off); heights 512 m from the floor are refused."""
+    rng = np.random.default_rng(5)
+    h0 = rng.random((48, 48)) * 2.0
+    s = h0 - rng.random((48, 48)) * 0.7
+    h = h0.copy()
+    st = relax(h, s, 33.0, 0.25)
+    steps = (h - h0) / QUANTUM_M
+    assert np.abs(steps - np.round(steps)).max() < 1e-6 and np.abs(steps).max() > 1e4
+    assert (h0.sum() - h.sum()) * 0.0625 == pytest.approx(st.left_world_m3, rel=1e-12)
+    assert np.all(h >= s)
+    with pytest.raises(ValueError, match="512 m or more from floor_m"):
+        relax(np.full((8, 8), 600.0), np.zeros((8, 8)), 33.0, 0.25)
 
 
 def test_relax_batch_equals_separate_relax_calls():
@@ -172,7 +193,6 @@ def test_relax_batch_equals_separate_relax_calls():
         st = relax(h1, s[b], repose[b], 0.25, tuple(boxes[b]), 1.0, 1e-4, 100000, 0.0)
         assert np.array_equal(hb[b], h1)
         assert stats[b] == st
-        assert 0 < st.cells_evaluated <= st.cell_updates
 
 
 def test_edge_flux_ledger_equals_region_volume_change():
