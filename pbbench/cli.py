@@ -28,9 +28,11 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("target", choices=PERF_TARGETS, help="what to measure")
     perf.add_argument("--seconds", type=float, default=3.0, help="time budget per measurement [s]")
     perf.add_argument("--json", action="store_true", help="print the measurements as JSON")
-    perf.add_argument("--mpm-scale", choices=SCALES, default="smoke",
-                      help="mpm only: the scene preset whose first segment is timed (paper needs a GPU)")
-    perf.add_argument("--scoops", type=_positive, default=1, help="mpm only: scoops timed after settling")
+    perf.add_argument("--mpm-scale", choices=SCALES, default=None,
+                      help="mpm only: the scene preset whose first segment is timed (default smoke; paper needs a GPU)")
+    perf.add_argument("--scoops", type=_positive, default=None, help="mpm only: scoops timed after settling (default 1)")
+    perf.add_argument("--device", default=None,
+                      help="minislope only: also time the torch batched relaxation on this device (e.g. cuda)")
     return p
 
 
@@ -56,14 +58,20 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _perf(args: argparse.Namespace) -> int:
+    for flag, value, target in (("--mpm-scale", args.mpm_scale, "mpm"), ("--scoops", args.scoops, "mpm"),
+                                ("--device", args.device, "minislope")):
+        if value is not None and args.target != target:
+            print(f"pbbench: error: {flag} applies to `pbbench perf {target}` only; drop it for {args.target}",
+                  file=sys.stderr)
+            return 2
     if args.target == "minislope":
         from pbdata.generators.minislope.perf import measure
 
-        result = measure(seconds=args.seconds)
+        result = measure(seconds=args.seconds, device=args.device)
     elif args.target == "mpm":
         from pbdata.generators.mpm import measure
 
-        result = measure(args.mpm_scale, scoops=args.scoops)
+        result = measure(args.mpm_scale or "smoke", scoops=args.scoops or 1)
     else:
         from pbbench.models.perf import measure_train_speed
 

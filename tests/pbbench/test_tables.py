@@ -48,6 +48,17 @@ def test_perf_mpm_rejects_a_bad_scoop_count_before_simulating():
     assert "--scoops" in r.stderr and "must be >= 1" in r.stderr
 
 
+@pytest.mark.parametrize("target, flag", [("minislope", ["--scoops", "2"]), ("train", ["--mpm-scale", "paper"]),
+                                          ("mpm", ["--device", "cuda"])])
+def test_perf_refuses_a_flag_of_another_target(target, flag):
+    """A perf flag that belongs to another target is a one-line usage error (exit 2), not silently ignored."""
+    r = subprocess.run([sys.executable, "-m", "pbbench.cli", "perf", target, *flag], capture_output=True, text=True)
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [
+        f"pbbench: error: {flag[0]} applies to `pbbench perf {'minislope' if flag[0] == '--device' else 'mpm'}` "
+        f"only; drop it for {target}"]
+
+
 def test_table2_smoke_interventions_and_tile_counts(tmp_root):
     """table2 reports every intervention row with all six outputs, and the tiles the reads touch."""
     (md,) = tables.run("table2", scale="smoke", progress=False, root=tmp_root)

@@ -17,7 +17,10 @@
   (``World.copy()`` + scoop from one pre-action state), and sequential episodes in several
   processes at once (aggregate over their common wall time), plus the bulk relaxation
   aggregate over the same processes;
-- sweeps per scoop (median, p90) and the worst relative volume-budget error seen.
+- sweeps per scoop (median, p90) and the worst relative volume-budget error seen;
+- with ``device``: the torch batched path (``relax_torch.relax_batch_torch``) on that device,
+  ``torch_batch`` bulk fields per call, aggregate cell-updates/s, and whether its heights and
+  stats equal the compiled kernel's (``relax_batch`` on the CPU) bit for bit.
 
 Definitions: a cell update is one cell of the relaxation box in one sweep (its edges to the
 right and below evaluated once); rates are per wall-clock second. Single-process rates are
@@ -195,6 +198,41 @@ def _parallel(cfg: MiniSlopeConfig, processes: int, worlds: int, per_world: int,
     return {"scoops_per_s": rate(0), "relax_cell_updates_per_s": rate(3)}
 
 
+def measure_torch(cfg: MiniSlopeConfig, device: str, batch: int, seconds: float, seed: int = 0) -> dict[str, Any]:
+    """The torch batched relaxation on ``device``: (B, N, N) bulk fields per call; rate and bit-equality."""
+    import torch
+
+    from pbdata.generators.minislope.relax_torch import relax_batch_torch
+
+    rc, cell = cfg.relax, cfg.world.cell_size_m
+    fields = [_bulk_field(cfg, seed + 100 + b) for b in range(batch)]
+    h0, s = np.stack([f[0] for f in fields]), np.stack([f[1] for f in fields])
+    s_t = torch.tensor(s, device=device)
+    dev = torch.device(device)
+
+    def once() -> tuple[int, float, torch.Tensor, list[P.RelaxStats]]:
+        h = torch.tensor(h0, device=device)
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        t = time.perf_counter()
+        st = relax_batch_torch(h, s_t, 35.0, cell, None, rc.flux_gain, rc.tol_m, rc.max_sweeps, cfg.world.floor_m)
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        return sum(x.cell_updates for x in st), time.perf_counter() - t, h, st
+
+    _, _, h_t, st_t = once()  # warm; checked against the compiled kernel below
+    h_ref = h0.copy()
+    st_ref = P.relax_batch(h_ref, s, 35.0, cell, None, rc.flux_gain, rc.tol_m, rc.max_sweeps, cfg.world.floor_m)
+    equal = bool(np.array_equal(h_t.cpu().numpy(), h_ref)) and st_t == st_ref
+    rates = _repeat(seconds, lambda: once()[:2])
+    return {
+        "relax_torch_device": str(dev) + (f" ({torch.cuda.get_device_name(dev)})" if dev.type == "cuda" else ""),
+        "relax_torch_batch": batch,
+        "relax_torch_cell_updates_per_s": max(rates),
+        "relax_torch_equals_compiled_kernel": equal,
+    }
+
+
 def measure(
     cfg: MiniSlopeConfig | None = None,
     seconds: float = 3.0,
@@ -203,11 +241,15 @@ def measure(
     scoops_per_world: int = 40,
     seed: int = 0,
     batch: int = 8,
+    device: str | None = None,
+    torch_batch: int | None = None,
 ) -> dict[str, Any]:
     """Measure MiniSlope throughput on this machine; a flat dict of rates per second (module docstring).
 
     Each measurement runs for about ``seconds``; ``processes`` <= 1 skips the multi-process run.
-    The episode pool (``worlds`` x ``scoops_per_world`` pre-drawn actions) is built untimed."""
+    The episode pool (``worlds`` x ``scoops_per_world`` pre-drawn actions) is built untimed.
+    ``device`` (e.g. "cuda") adds the torch batched path, ``torch_batch`` fields per call
+    (default 2048 on a GPU, 8 otherwise)."""
     cfg = MiniSlopeConfig() if cfg is None else cfg
     t_start = time.perf_counter()
     episodes = _episodes(cfg, seed, worlds, scoops_per_world)
@@ -264,6 +306,9 @@ def measure(
         par = _parallel(cfg, processes, worlds, scoops_per_world, seconds, seed)
         out["scoops_per_s_parallel"] = par["scoops_per_s"]
         out["relax_cell_updates_per_s_parallel"] = par["relax_cell_updates_per_s"]
+    if device is not None:
+        tb = torch_batch or (2048 if device.startswith("cuda") else 8)
+        out.update(measure_torch(cfg, device, tb, seconds, seed))
     out["measure_wall_s"] = time.perf_counter() - t_start
     return out
 
