@@ -265,8 +265,11 @@ def measure(
     n = cfg.world.cell_count
     src64 = tuple(np.random.default_rng(0).random((2, n, n)))
     src32 = tuple((a * 2**20).astype(np.int32) for a in src64)  # the kernel's fixed-point quanta
-    ceiling, ceiling64 = (max(_repeat(min(seconds, 1.0), lambda s=src, d=tuple(np.empty_like(a) for a in src):
-                                      _memcpy_once(d, s), min_runs=5)) for src in (src32, src64))
+    ceilings = []
+    for src in (src32, src64):
+        dst = tuple(np.empty_like(a) for a in src)
+        ceilings.append(max(_repeat(min(seconds, 1.0), lambda s=src, d=dst: _memcpy_once(d, s), min_runs=5)))
+    ceiling, ceiling64 = ceilings
     h = h0.copy()
     t = time.perf_counter()
     st, _ = P.relax_numpy_reference(h, s, 35.0, cfg.world.cell_size_m, None, cfg.relax.flux_gain, cfg.relax.tol_m,

@@ -63,7 +63,8 @@ import math
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, types
+from numba.extending import overload
 
 from pbdata.generators.minislope.config import MiniSlopeConfig
 
@@ -224,9 +225,26 @@ def _quanta(h, s, floor_m):
     return q, q - math.floor((h - s) * _PER_M)
 
 
-# The flux of an excess drop of ex quanta is trunc(float32(half_gain) x float32(ex)) quanta: ex >> 1
-# at gain 1 for any drop under 16 m (float32 holds such integers exactly), and one int32-wide
-# vector multiply for other gains. The numpy reference computes the same float32 product.
+def _flux_quanta(ex, half_gain):
+    """Flux of an excess drop of ``ex`` quanta: ex >> 1 at gain 1 (``half_gain`` None), else
+    trunc(float32(half_gain) x float32(ex)) (one int32-wide vector multiply; the numpy and torch
+    references compute the same float32 product). The two agree for drops under 16 m."""
+    if half_gain is None:
+        return ex >> 1
+    return int(np.float32(half_gain) * np.float32(ex))
+
+
+@overload(_flux_quanta, inline="always")
+def _flux_quanta_impl(ex, half_gain):
+    # chosen at compile time by the type of half_gain: the gain-1 kernel has a shift, not a multiply
+    if isinstance(half_gain, types.NoneType):
+        return lambda ex, half_gain: np.int32(ex >> 1)
+    return lambda ex, half_gain: np.int32(np.float32(half_gain) * np.float32(ex))
+
+
+def _half_gain(flux_gain: float) -> float | None:
+    """The kernels' ``half_gain`` argument: None selects the gain-1 (shift) specialization."""
+    return None if flux_gain == 1.0 else 0.5 * flux_gain
 
 
 @njit(cache=True, inline="always")
@@ -241,7 +259,6 @@ def _edges(hs, ss, ia, ib, m, crit_q, tol_q, half_gain):
     ub = np.uint64(ib)
     crit = np.int32(crit_q)  # int32 operands throughout, or numba widens the lanes to int64
     tol = np.int32(tol_q)
-    hg32 = np.float32(half_gain)
     for kk in range(np.uint64(m)):
         k = np.uint64(kk)
         a = hs[ua + k]
@@ -252,7 +269,7 @@ def _edges(hs, ss, ia, ib, m, crit_q, tol_q, half_gain):
         pos = d > 0
         ex = np.int32(np.int32(abs(d)) - crit)
         mov = np.int32(a - sa) if pos else np.int32(b - sb)
-        f = min(np.int32(hg32 * np.float32(ex)), mov)  # >= 0 where ex > tol (mov >= 0 by invariant)
+        f = min(_flux_quanta(ex, half_gain), mov)  # >= 0 where ex > tol (mov >= 0 by invariant)
         f = f if ex > tol else np.int32(0)
         fs = f if pos else np.int32(-f)
         hs[ua + k] = np.int32(a - fs)
@@ -322,13 +339,12 @@ def _split(h, s, floor_m, R0, R1, C0, C1):
 @njit(cache=True, inline="always")
 def _sink_run(hs, ss, i0, stride, n, crit, tol, half_gain):
     """Drain the n cells hs[i0 + k stride] into the ghost ring at the floor (quantum 0); outflow quanta."""
-    hg32 = np.float32(half_gain)
     left = 0
     for k in range(n):
         i = np.uint64(i0 + k * stride)
         a = hs[i]
         ex = a - crit
-        f = min(np.int32(hg32 * np.float32(ex)), np.int32(a - ss[i]))
+        f = min(_flux_quanta(ex, half_gain), np.int32(a - ss[i]))
         f = f if ex > tol else np.int32(0)
         hs[i] = np.int32(a - f)
         left += f
@@ -523,7 +539,7 @@ def relax(
         raise ValueError("height_m must be >= support_m everywhere (material cannot lie below the support)")
     r0, r1, c0, c1 = _box(box, height_m.shape)
     crit, tol = _relax_quanta(repose_deg, cell_size_m, tol_m)
-    out = _relax_kernel(height_m, support_m, crit, 0.5 * flux_gain, tol, r0, r1, c0, c1, int(max_sweeps), floor_m,
+    out = _relax_kernel(height_m, support_m, crit, _half_gain(flux_gain), tol, r0, r1, c0, c1, int(max_sweeps), floor_m,
                         _REGION_MARGIN)
     sweeps, updates, converged, left, ur0, ur1, uc0, uc1 = out
     return RelaxStats(int(sweeps), int(updates), bool(converged), left * QUANTUM_M * cell_size_m**2,
@@ -563,7 +579,7 @@ def relax_batch(
     tol = _relax_quanta(45.0, cell_size_m, tol_m)[1]
     floor = np.ascontiguousarray(np.broadcast_to(np.asarray(floor_m, np.float64), (nb,)))
     out = np.zeros((nb, 8), np.int64)
-    _relax_batch_kernel(height_m, support_m, crit, 0.5 * flux_gain, tol, bx, int(max_sweeps), floor, _REGION_MARGIN,
+    _relax_batch_kernel(height_m, support_m, crit, _half_gain(flux_gain), tol, bx, int(max_sweeps), floor, _REGION_MARGIN,
                         out)
     area = cell_size_m**2
     return [RelaxStats(int(o[0]), int(o[1]), bool(o[2]), int(o[3]) * QUANTUM_M * area,
@@ -593,7 +609,7 @@ def relax_numpy_reference(
     nr, nc = h.shape
     r0, r1, c0, c1 = _box(box, h.shape)
     crit, tol = _relax_quanta(repose_deg, cell_size_m, tol_m)
-    half_gain = 0.5 * flux_gain
+    half_gain = _half_gain(flux_gain)
     q0 = np.floor((h - floor_m) * _PER_M + 0.5)
     q = q0.astype(np.int64)
     sq = (q0 - np.floor((h - s) * _PER_M)).astype(np.int64)
@@ -605,7 +621,7 @@ def relax_numpy_reference(
     converged = False
 
     def flux(ex, mov):
-        g = np.trunc(np.float32(half_gain) * ex.astype(np.float32)).astype(np.int64)
+        g = ex >> 1 if half_gain is None else np.trunc(np.float32(half_gain) * ex.astype(np.float32)).astype(np.int64)
         return np.where(ex > tol, np.maximum(np.minimum(g, mov), 0), 0)
 
     while sweeps < max_sweeps:
@@ -1114,7 +1130,7 @@ def _relax(world: World, cut: _Cut, fail: _Fail, cfg: MiniSlopeConfig) -> _Relax
     fp0, crop0 = _region_sums(h, cut.labels, *cut.label_box)
     lr0, lr1, lc0, lc1 = loose_box
     before = h[lr0:lr1, lc0:lc1].copy()
-    out = _relax_kernel(h, world.support_m, crit, 0.5 * rc.flux_gain, tol, r0, r1, c0, c1, rc.max_sweeps,
+    out = _relax_kernel(h, world.support_m, crit, _half_gain(rc.flux_gain), tol, r0, r1, c0, c1, rc.max_sweeps,
                         world.floor_m, _REGION_MARGIN)
     _mark_loosened(h, before, lr0, lc0, world.loosened, cfg.material.loosen_threshold_m)
     fp1, crop1 = _region_sums(h, cut.labels, *cut.label_box)

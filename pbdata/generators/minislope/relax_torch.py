@@ -16,12 +16,16 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from pbdata.generators.minislope.physics import _LIMIT_Q, _PER_M, QUANTUM_M, RelaxStats, _relax_quanta
+from pbdata.generators.minislope.physics import _LIMIT_Q, _PER_M, QUANTUM_M, RelaxStats, _half_gain, _relax_quanta
 
 
-def _flux(ex: torch.Tensor, mov: torch.Tensor, half_gain: float, tol: int) -> torch.Tensor:
-    """Whole-quanta flux of an excess drop ``ex`` (int32), at most ``mov``; 0 where ex <= tol."""
-    g = (ex.to(torch.float32) * np.float32(half_gain)).trunc().to(torch.int32)
+def _flux(ex: torch.Tensor, mov: torch.Tensor, half_gain: float | None, tol: int) -> torch.Tensor:
+    """Whole-quanta flux of an excess drop ``ex`` (int32), at most ``mov``; 0 where ex <= tol
+    (``physics._flux_quanta``: a shift at gain 1, else a float32 product)."""
+    if half_gain is None:
+        g = ex >> 1
+    else:
+        g = (ex.to(torch.float32) * np.float32(half_gain)).trunc().to(torch.int32)
     return torch.where(ex > tol, torch.minimum(g, mov), torch.zeros_like(ex))
 
 
@@ -62,7 +66,7 @@ def relax_batch_torch(
     crit = torch.tensor([_relax_quanta(float(r), cell_size_m, tol_m)[0] for r in reposes], dtype=torch.int32,
                         device=dev).view(nb, 1, 1)
     tol = _relax_quanta(45.0, cell_size_m, tol_m)[1]
-    half_gain = 0.5 * flux_gain
+    half_gain = _half_gain(flux_gain)
     floor = torch.as_tensor(np.broadcast_to(np.asarray(floor_m, np.float64), (nb,)).copy(), device=dev).view(nb, 1, 1)
     q0 = torch.floor((h - floor) * _PER_M + 0.5)
     if bool((q0.abs() >= _LIMIT_Q).any()):
