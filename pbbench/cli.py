@@ -7,6 +7,8 @@ import json
 import os
 import sys
 
+import pbbench
+
 PERF_TARGETS = ("minislope", "train", "mpm")
 SCALES = ("smoke", "paper", "large")
 
@@ -91,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     args.argv = argv
     # deterministic cuBLAS on CUDA (set before the first CUDA call; spawned --jobs workers inherit it)
-    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", pbbench.CUBLAS_WORKSPACE_CONFIG)
     from pbdata.errors import PbdataError
 
     try:

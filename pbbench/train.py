@@ -35,6 +35,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+import pbbench
 from pbbench.data import to_torch
 from pbbench.features import DELTA_SCALE_M, JOINT_SCALES
 from pbbench.models import HISTORY_MODELS, MODELS, build_model
@@ -175,7 +176,7 @@ def derive_seed(seed: int, *names: object) -> int:
 def configure_torch(cfg: TrainConfig) -> None:
     """Threads and determinism, from the config (seeds are set where models are built)."""
     if cfg.deterministic:  # deterministic cuBLAS; read at the first cuBLAS call, so set it before
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", pbbench.CUBLAS_WORKSPACE_CONFIG)
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     torch.use_deterministic_algorithms(cfg.deterministic, warn_only=True)

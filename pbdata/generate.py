@@ -82,7 +82,7 @@ def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True
             store.append(episodes, units_done=stop, made_on=made_on)
             if unit_dir is not None:  # committed: their checkpoints are spent
                 for p in unit_dir.glob("*"):
-                    if _unit_of(p) is not None and _unit_of(p) < stop:
+                    if (unit := _unit_of(p)) is not None and unit < stop:
                         p.unlink(missing_ok=True)
             bar.update(stop - done)
             done = stop

@@ -510,10 +510,14 @@ def _box(box: tuple[int, int, int, int] | None, shape: tuple[int, int]) -> tuple
     return max(0, r0), min(shape[0], r1), max(0, c0), min(shape[1], c1)
 
 
+def _to_quanta(x_m: float) -> int:
+    """``x_m`` [m] in whole height quanta (nearest)."""
+    return math.floor(x_m * _PER_M + 0.5)
+
+
 def _relax_quanta(repose_deg: float, cell_size_m: float, tol_m: float) -> tuple[int, int]:
     """(critical drop, tolerance) of ``repose_deg`` on ``cell_size_m`` cells, in whole quanta (nearest)."""
-    crit_m = cell_size_m * math.tan(math.radians(repose_deg))
-    return math.floor(crit_m * _PER_M + 0.5), math.floor(tol_m * _PER_M + 0.5)
+    return _to_quanta(cell_size_m * math.tan(math.radians(repose_deg))), _to_quanta(tol_m)
 
 
 def relax(
@@ -576,7 +580,7 @@ def relax_batch(
         bx = np.array([_box(tuple(b), (nr, nc)) for b in np.asarray(boxes).reshape(nb, 4)], np.int64)
     reposes = np.broadcast_to(np.asarray(repose_deg, np.float64), (nb,))
     crit = np.array([_relax_quanta(float(r), cell_size_m, tol_m)[0] for r in reposes], np.int64)
-    tol = _relax_quanta(45.0, cell_size_m, tol_m)[1]
+    tol = _to_quanta(tol_m)
     floor = np.ascontiguousarray(np.broadcast_to(np.asarray(floor_m, np.float64), (nb,)))
     out = np.zeros((nb, 8), np.int64)
     _relax_batch_kernel(height_m, support_m, crit, _half_gain(flux_gain), tol, bx, int(max_sweeps), floor, _REGION_MARGIN,

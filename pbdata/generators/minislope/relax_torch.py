@@ -16,7 +16,15 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from pbdata.generators.minislope.physics import _LIMIT_Q, _PER_M, QUANTUM_M, RelaxStats, _half_gain, _relax_quanta
+from pbdata.generators.minislope.physics import (
+    _LIMIT_Q,
+    _PER_M,
+    QUANTUM_M,
+    RelaxStats,
+    _half_gain,
+    _relax_quanta,
+    _to_quanta,
+)
 
 
 def _flux(ex: torch.Tensor, mov: torch.Tensor, half_gain: float | None, tol: int) -> torch.Tensor:
@@ -65,7 +73,7 @@ def relax_batch_torch(
     reposes = np.broadcast_to(np.asarray(repose_deg, np.float64), (nb,))
     crit = torch.tensor([_relax_quanta(float(r), cell_size_m, tol_m)[0] for r in reposes], dtype=torch.int32,
                         device=dev).view(nb, 1, 1)
-    tol = _relax_quanta(45.0, cell_size_m, tol_m)[1]
+    tol = _to_quanta(tol_m)
     half_gain = _half_gain(flux_gain)
     floor = torch.as_tensor(np.broadcast_to(np.asarray(floor_m, np.float64), (nb,)).copy(), device=dev).view(nb, 1, 1)
     q0 = torch.floor((h - floor) * _PER_M + 0.5)
