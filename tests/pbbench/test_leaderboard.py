@@ -34,3 +34,11 @@ def test_smoke_run_cannot_write_to_leaderboards():
     assert lb.output_dir("smoke") != lb.LEADERBOARDS
     with pytest.raises(ValueError, match="may not write to leaderboards"):
         lb.write("table1", [lb.Row("Local", "J1", [0.5])], _prov(), scale="smoke", out_dir=lb.LEADERBOARDS)
+
+
+def test_git_commit_is_named_by_pbbench_commit_when_set(monkeypatch):
+    monkeypatch.delenv("PBBENCH_COMMIT", raising=False)
+    head = lb.git_commit()
+    assert head.split("+")[0] != "" and head != "unknown"  # this checkout has .git
+    monkeypatch.setenv("PBBENCH_COMMIT", "0123abcd")
+    assert lb.git_commit() == "0123abcd"
