@@ -240,7 +240,7 @@ def measure(
     worlds: int = 8,
     scoops_per_world: int = 40,
     seed: int = 0,
-    batch: int = 8,
+    batch: int = 32,
     device: str | None = None,
     torch_batch: int | None = None,
 ) -> dict[str, Any]:

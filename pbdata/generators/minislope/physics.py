@@ -62,6 +62,7 @@ import dataclasses
 import math
 from typing import TYPE_CHECKING
 
+import numba
 import numpy as np
 from numba import njit, prange, types
 from numba.extending import overload
@@ -583,8 +584,9 @@ def relax_batch(
     tol = _to_quanta(tol_m)
     floor = np.ascontiguousarray(np.broadcast_to(np.asarray(floor_m, np.float64), (nb,)))
     out = np.zeros((nb, 8), np.int64)
-    _relax_batch_kernel(height_m, support_m, crit, _half_gain(flux_gain), tol, bx, int(max_sweeps), floor, _REGION_MARGIN,
-                        out)
+    with numba.parallel_chunksize(1):  # worlds differ in cost (sweeps, boxes): a thread takes the next as it frees
+        _relax_batch_kernel(height_m, support_m, crit, _half_gain(flux_gain), tol, bx, int(max_sweeps), floor,
+                            _REGION_MARGIN, out)
     area = cell_size_m**2
     return [RelaxStats(int(o[0]), int(o[1]), bool(o[2]), int(o[3]) * QUANTUM_M * area,
                        (int(o[4]), int(o[5]), int(o[6]), int(o[7]))) for o in out]
