@@ -54,8 +54,8 @@ def git_commit() -> str:
     def git(*args):
         return subprocess.run(["git", *args], cwd=REPO, capture_output=True, text=True).stdout.strip()
 
-    if os.environ.get("PBBENCH_COMMIT"):
-        return os.environ["PBBENCH_COMMIT"]
+    if named := os.environ.get("PBBENCH_COMMIT"):
+        return named
     sha = git("rev-parse", "HEAD")
     if not sha:
         return "unknown"
