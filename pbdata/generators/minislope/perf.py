@@ -9,7 +9,9 @@
   cell's height and support quanta in and its height quanta out (int32, fixed point), so the
   ceiling is the rate at which ``np.copyto`` copies those same two (N, N) int32 arrays, in
   cells/s; and the kernel's fraction of it (the world's float64 arrays copy at
-  ``memcpy_f64_cell_updates_per_s``);
+  ``memcpy_f64_cell_updates_per_s``). The kernel, its batched form and the copy run in
+  interleaved rounds, and each fraction is the median of the per-round ratios, so that kernel
+  and ceiling are compared on the same state of a machine whose speed drifts;
 - the same kernel batched: ``relax_batch`` over ``batch`` independent bulk fields (B, N, N),
   the worlds spread over numba's threads (both cores), aggregate cell-updates/s;
 - the plain-numpy reference relaxation on the same bulk workload;
@@ -63,6 +65,20 @@ def _repeat(budget_s: float, fn: Callable[[], tuple[int, float]], min_runs: int 
         count, seconds = fn()
         rates.append(count / seconds)
     return rates
+
+
+def _rounds(budget_s: float, fns: dict[str, Callable[[], tuple[int, float]]], min_rounds: int = 3) -> dict[str, np.ndarray]:
+    """Run every ``fn`` once per round, round after round, until ``budget_s`` has passed: per-round rates (R,).
+
+    Interleaving pairs the measurements in time, so a ratio taken within a round compares them on the
+    same state of the machine (a shared VM's speed drifts by about 2x within minutes)."""
+    rates: dict[str, list[float]] = {k: [] for k in fns}
+    start = time.perf_counter()
+    while len(rates[next(iter(fns))]) < min_rounds or time.perf_counter() - start < budget_s:
+        for k, fn in fns.items():
+            count, seconds = fn()
+            rates[k].append(count / seconds)
+    return {k: np.asarray(v) for k, v in rates.items()}
 
 
 def _relax_bulk_once(cfg: MiniSlopeConfig, h0: np.ndarray, s: np.ndarray) -> tuple[int, float]:
@@ -255,21 +271,23 @@ def measure(
     episodes = _episodes(cfg, seed, worlds, scoops_per_world)
     sweeps, worst = _check_episodes(cfg, episodes, seed)  # also warms caches and compiled code
     h0, s = _bulk_field(cfg, seed)
-    bulk = _repeat(seconds, lambda: _relax_bulk_once(cfg, h0, s), min_runs=3)
     st_bulk = P.relax(h0.copy(), s, 35.0, cfg.world.cell_size_m, None, cfg.relax.flux_gain, cfg.relax.tol_m,
                       cfg.relax.max_sweeps, cfg.world.floor_m)
     fields = [_bulk_field(cfg, seed + 1 + b) for b in range(batch)]
     hb, sb = np.stack([f[0] for f in fields]), np.stack([f[1] for f in fields])
     _relax_batch_once(cfg, hb[:1], sb[:1])  # compile / warm the threads
-    batched = _repeat(seconds, lambda: _relax_batch_once(cfg, hb, sb), min_runs=3)
     n = cfg.world.cell_count
     src64 = tuple(np.random.default_rng(0).random((2, n, n)))
     src32 = tuple((a * 2**20).astype(np.int32) for a in src64)  # the kernel's fixed-point quanta
-    ceilings = []
-    for src in (src32, src64):
-        dst = tuple(np.empty_like(a) for a in src)
-        ceilings.append(max(_repeat(min(seconds, 1.0), lambda s=src, d=dst: _memcpy_once(d, s), min_runs=5)))
-    ceiling, ceiling64 = ceilings
+    dst32, dst64 = (tuple(np.empty_like(a) for a in src) for src in (src32, src64))
+    # the kernel, its batched form and the copy ceiling interleaved (``_rounds``): best rates, and the
+    # fractions of the ceiling as medians of per-round ratios
+    r = _rounds(2 * seconds, {"bulk": lambda: _relax_bulk_once(cfg, h0, s),
+                              "batched": lambda: _relax_batch_once(cfg, hb, sb),
+                              "memcpy": lambda: _memcpy_once(dst32, src32)})
+    bulk, batched = r["bulk"], r["batched"]
+    ceiling = float(r["memcpy"].max())
+    ceiling64 = max(_repeat(min(seconds, 1.0), lambda: _memcpy_once(dst64, src64), min_runs=5))
     h = h0.copy()
     t = time.perf_counter()
     st, _ = P.relax_numpy_reference(h, s, 35.0, cfg.world.cell_size_m, None, cfg.relax.flux_gain, cfg.relax.tol_m,
@@ -278,19 +296,20 @@ def measure(
     seq = _repeat(seconds, lambda: _sequential_once(cfg, episodes, seed + 1))
     cand = _repeat(seconds, lambda: _candidates_once(cfg, episodes, seed + 2))
     stage = _repeat(seconds, lambda: _relax_stage_once(cfg, episodes, seed + 3))
-    best = max(bulk)
+    best = float(bulk.max())
     out: dict[str, Any] = {
         "relax_cell_updates_per_s": best,
         "relax_cell_updates_per_s_median": float(np.median(bulk)),
         "relax_in_scoop_cell_updates_per_s": max(stage),
-        "relax_batched_cell_updates_per_s": max(batched),
+        "relax_batched_cell_updates_per_s": float(batched.max()),
         "relax_batch_size": batch,
         "relax_batch_threads": numba.get_num_threads(),
-        "relax_batched_fraction_of_memcpy_ceiling": max(batched) / ceiling,
+        "relax_batched_fraction_of_memcpy_ceiling": float(np.median(batched / r["memcpy"])),
         "relax_bulk_sweeps": st_bulk.sweeps,
         "memcpy_ceiling_cell_updates_per_s": ceiling,
         "memcpy_f64_cell_updates_per_s": ceiling64,
-        "relax_fraction_of_memcpy_ceiling": best / ceiling,
+        "relax_fraction_of_memcpy_ceiling": float(np.median(bulk / r["memcpy"])),
+        "relax_rounds": len(bulk),
         "numpy_reference_cell_updates_per_s": numpy_rate,
         "numba_speedup_over_numpy": best / numpy_rate,
         "scoops_per_s": max(seq),
