@@ -58,15 +58,6 @@ def _bulk_field(cfg: MiniSlopeConfig, seed: int) -> tuple[np.ndarray, np.ndarray
     return h, h - rng.random((n, n)) * 0.7
 
 
-def _repeat(budget_s: float, fn: Callable[[], tuple[int, float]], min_runs: int = 1) -> list[float]:
-    """Run ``fn`` (returning (count, seconds)) until ``budget_s`` has passed; per-run rates."""
-    rates, start = [], time.perf_counter()
-    while len(rates) < min_runs or time.perf_counter() - start < budget_s:
-        count, seconds = fn()
-        rates.append(count / seconds)
-    return rates
-
-
 def _rounds(budget_s: float, fns: dict[str, Callable[[], tuple[int, float]]], min_rounds: int = 3) -> dict[str, np.ndarray]:
     """Run every ``fn`` once per round, round after round, until ``budget_s`` has passed: per-round rates (R,).
 
@@ -79,6 +70,11 @@ def _rounds(budget_s: float, fns: dict[str, Callable[[], tuple[int, float]]], mi
             count, seconds = fn()
             rates[k].append(count / seconds)
     return {k: np.asarray(v) for k, v in rates.items()}
+
+
+def _repeat(budget_s: float, fn: Callable[[], tuple[int, float]], min_runs: int = 1) -> np.ndarray:
+    """Run ``fn`` (returning (count, seconds)) until ``budget_s`` has passed; per-run rates (``_rounds`` of one)."""
+    return _rounds(budget_s, {"fn": fn}, min_runs)["fn"]
 
 
 def _relax_bulk_once(cfg: MiniSlopeConfig, h0: np.ndarray, s: np.ndarray) -> tuple[int, float]:

@@ -317,11 +317,13 @@ def test_perf_measure_smoke():
         assert out[key] > 0
     assert out["relax_torch_equals_compiled_kernel"] is True
     assert out["volume_budget_worst_rel_error"] < 1e-9
+    assert out["relax_rounds"] >= 3
+    assert 0 < out["relax_fraction_of_memcpy_ceiling"] and 0 < out["relax_batched_fraction_of_memcpy_ceiling"]
 
 
 def test_perf_rounds_interleave_and_pair_the_measurements():
     """perf._rounds runs every measurement once per round (so a per-round ratio compares them on the same
-    machine state) and returns per-round rates in order."""
+    machine state) and returns per-round rates in order (measure's paired keys: test_perf_measure_smoke)."""
     from pbdata.generators.minislope import perf
 
     calls: list[str] = []
@@ -335,9 +337,6 @@ def test_perf_rounds_interleave_and_pair_the_measurements():
     r = perf._rounds(0.0, {"a": fn("a", 10, 2.0), "b": fn("b", 1, 0.5)}, min_rounds=3)
     assert calls == ["a", "b"] * 3
     assert np.array_equal(r["a"], [5.0, 15.0, 25.0]) and np.array_equal(r["b"], [4.0, 8.0, 12.0])
-    out = perf.measure(seconds=0.02, processes=1, worlds=1, scoops_per_world=2, batch=2)
-    assert out["relax_rounds"] >= 3
-    assert 0 < out["relax_fraction_of_memcpy_ceiling"] and 0 < out["relax_batched_fraction_of_memcpy_ceiling"]
 
 
 def _torch_cases():
