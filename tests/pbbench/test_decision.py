@@ -76,13 +76,21 @@ def test_every_candidate_reads_the_same_pre_action_belief(name):
 
 
 def _toy_problem(B=48, C=7, seed=0):
-    """Features where the history reveals a per-state factor m that scales V (and so utility)."""
+    """Features where only the history tells whether deep or shallow candidates are best.
+
+    V = 0.6 + 2.5 m (depth - 0.4 m) with a per-state factor m whose sign alternates from state
+    to state and which only the history carries; the local features see the action alone, so
+    they cannot rank the candidates, and the wrong history (the previous state's) always has
+    the opposite sign, so it reverses the ranking.
+    """
     g = torch.Generator().manual_seed(seed)
     action = _candidates(B, C, seed)
-    m = 0.5 + torch.rand(B, 1, generator=g)
+    sign = torch.ones(B, 1)
+    sign[1::2] = -1.0
+    m = sign * (0.5 + torch.rand(B, 1, generator=g))  # (B, 1)
     travel, depth = action[..., 2], action[..., 3]
-    V = m * travel * depth * (1 + 0.5 * torch.randn(B, C, generator=g).clamp(-1, 1))
-    F = 60 * depth * m
+    V = 0.6 + 2.5 * m * (depth - 0.4) + 0.05 * torch.randn(B, C, generator=g)
+    F = 60 * depth
     R = 0.1 * travel
     outcome = torch.stack([V, F, 0.1 * V, R], -1)
     local = torch.randn(B, C, 52, generator=g) * 0.1
@@ -96,16 +104,20 @@ def _toy_problem(B=48, C=7, seed=0):
 def test_head_trains_and_uses_history():
     """Training lowers the loss, selection beats random, and the correct history beats a wrong one."""
     feats, outcome = _toy_problem()
-    cfg = DecisionConfig(epochs=40, lr=3e-3)
+    cfg = DecisionConfig(epochs=40, lr=1e-2)
     head, history = train_decision_head(feats, outcome, cfg)
-    assert history[-1]["total"] < history[0]["total"]
     util = utility(outcome, feats.action)
     with torch.no_grad():
         right = evaluate_head(head, feats, outcome)
         wrong = decision_metrics(head(feats, feats.wrong_history).score, util)
-        rand = decision_metrics(torch.randn_like(util), util)
-    assert right["regret"] < rand["regret"]
-    assert right["pairwise"] >= wrong["pairwise"]
+    random_regret = float((util.max(1).values[:, None] - util).mean())  # expected regret of a uniform pick
+    # Margins measured with _toy_problem(seed=s) and DecisionConfig(epochs=40, lr=1e-2, seed=s),
+    # spread over 12 seeds (s = 0..11): final / first epoch loss 0.003..0.008; regret 0.000..0.000
+    # against a random pick's 0.32..0.42; pairwise right - wrong 0.64..0.74 (right 0.87..0.92).
+    # A head that ignored the history would give right - wrong = 0 exactly.
+    assert history[-1]["total"] < 0.2 * history[0]["total"]
+    assert right["regret"] < 0.5 * random_regret
+    assert right["pairwise"] - wrong["pairwise"] > 0.3
     assert select(head, feats).shape == (48,)
 
 
