@@ -28,6 +28,7 @@ import math
 
 import numpy as np
 
+from pbdata.generators import portable_math
 from pbdata.generators.minislope.config import MiniSlopeConfig
 from pbdata.generators.minislope.physics import GRAVITY_MPS2, RelaxStats, relax, settle
 
@@ -209,9 +210,8 @@ def smooth_field(rng: np.random.Generator, n: int, cell_size_m: float, corr_m: f
     m = n + 2 * pad
     noise = rng.standard_normal((m, m))
     spec = np.fft.fft2(noise)
-    spec *= np.exp(_neg_quarter_k2(m, cell_size_m) * corr_m**2)
+    spec *= portable_math.exp(_neg_quarter_k2(m, cell_size_m) * corr_m**2)
     # ifft2 = ifft over the last axis, then over the first; the first-axis pass runs only on the
-    # kept columns (1-D transforms are independent per line, so this is bit-identical)
     # kept columns (1-D transforms are independent per line, so this is bit-identical); the result
     # lands in an (m, m) buffer so mean and std reduce over the same memory layout as before
     buf = np.empty((m, m), np.complex128)
@@ -297,7 +297,7 @@ def render_geometry(geom: Geometry, cfg: MiniSlopeConfig) -> tuple[np.ndarray, n
     deposit = np.zeros((n, n))
     for x, y, radius, hgt in geom.deposits:
         d2 = (xx - x) ** 2 + (yy - y) ** 2
-        deposit += hgt * np.exp(-0.5 * d2 / radius**2) * (d2 < 9.0 * radius**2)
+        deposit += hgt * portable_math.exp(-0.5 * d2 / radius**2) * (d2 < 9.0 * radius**2)
     dug |= deposit > 0.01
     return w.floor_m + z + deposit, deposit, dug
 

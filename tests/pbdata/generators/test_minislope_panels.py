@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -22,6 +25,13 @@ def stores(tmp_path_factory):
                             "--no-progress"]) == 0
         out[panel] = Store.open(path)
     return out
+
+
+@pytest.mark.parametrize("panel", panels.PANELS)
+def test_every_smoke_panel_hash_is_golden(stores, panel):
+    """The content hash of each smoke panel is pinned (test_portable_data.py says why it holds on every CPU)."""
+    golden = json.loads((Path(__file__).with_name("golden_hashes.json")).read_text())["smoke"]
+    assert stores[panel].content_hash == golden[panel]
 
 
 @pytest.mark.parametrize("panel", panels.PANELS)
