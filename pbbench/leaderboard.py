@@ -1,4 +1,4 @@
-"""Leaderboard tables with provenance: ours beside the paper's, ratio, seeds, 95 % interval.
+"""Leaderboard tables with provenance: ours beside the paper's, ratio, seeds, 95 % t interval.
 
 Only paper-scale runs write to ``leaderboards/``; any other scale writes under ``runs/``.
 """
@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pbbench.stats import bootstrap_ci
+from pbbench.stats import t_interval
+from pbdata import environment
 
 REPO = Path(__file__).resolve().parents[1]
 LEADERBOARDS = REPO / "leaderboards"
@@ -33,16 +34,18 @@ class Row:
     metric: str
     """Column label with unit, e.g. "J1" or "height_mm"."""
     values: Sequence[float]
-    """Our value per seed (or per resampling unit)."""
+    """Our value per ``unit``, in the run's seed order, so rows of one table pair up by position."""
     paper: float | None = None
     """The paper's value for this cell."""
+    unit: str = "seed"
+    """What one value is: "seed" (a training seed on the fixed evaluation set) or "material"."""
 
     def summary(self) -> dict:
-        mean, lo, hi = bootstrap_ci(self.values)
-        ratio = mean / self.paper if self.paper not in (None, 0) else float("nan")
-        return {"group": self.group, "metric": self.metric, "ours": mean, "ci95_low": lo, "ci95_high": hi,
+        ci = t_interval(self.values, unit=self.unit)
+        ratio = ci.mean / self.paper if self.paper not in (None, 0) else float("nan")
+        return {"group": self.group, "metric": self.metric, "ours": ci.mean, "ci95_low": ci.low, "ci95_high": ci.high,
                 "paper": float("nan") if self.paper is None else self.paper, "ratio": ratio,
-                "n": len(self.values), "values": " ".join(f"{v:.6g}" for v in self.values)}
+                "n": ci.n, "interval": ci.method, "values": " ".join(repr(float(v)) for v in self.values)}
 
 
 def git_commit() -> str:
@@ -75,6 +78,11 @@ def output_dir(scale: str) -> Path:
     return LEADERBOARDS if scale == "paper" else RUNS / scale
 
 
+INTERVAL_NOTE = ("95% CI: two-sided Student-t interval of the mean over the row's n independent units ({methods}). "
+                 "Seeds vary model initialisation and training order on fixed data (data seed 0), so a seed interval "
+                 "covers training variability on this evaluation set, not a resampling of its groups.")
+
+
 def write(name: str, rows: Sequence[Row], provenance: dict, scale: str, out_dir: Path | None = None) -> Path:
     """Write ``<name>.md`` and ``<name>.csv``; return the markdown path."""
     out = Path(out_dir) if out_dir is not None else output_dir(scale)
@@ -86,7 +94,8 @@ def write(name: str, rows: Sequence[Row], provenance: dict, scale: str, out_dir:
         w = csv.DictWriter(f, fieldnames=list(table[0]))
         w.writeheader()
         w.writerows(table)
-    lines = [f"# {name}", "", provenance.get("title", ""), "",
+    methods = sorted({t["interval"] for t in table})
+    lines = [f"# {name}", "", provenance.get("title", ""), "", INTERVAL_NOTE.format(methods="; ".join(methods)), "",
              "| row | metric | ours | 95% CI | paper | ours/paper | n |", "|---|---|---|---|---|---|---|"]
     for t in table:
         ci = "-" if np.isnan(t["ci95_low"]) else f"[{t['ci95_low']:.4g}, {t['ci95_high']:.4g}]"
@@ -105,7 +114,8 @@ PROVENANCE_KEYS = ("command", "commit", "datasets", "config", "seeds", "device",
 def provenance(command: str, datasets: dict[str, str], config: dict, seeds: Sequence[int], device: str,
                wall_time_s: float, scale: str, title: str = "", commit: str | None = None) -> dict:
     """Everything needed to rebuild a result: exact command, commit (of the code that ran,
-    captured when the run started), dataset content hashes, config, seeds, device and wall time."""
+    captured when the run started), dataset content hashes, config, seeds, device, wall time, and
+    the package versions and CPU model."""
     return {"title": title, "command": command, "commit": commit or git_commit(), "datasets": dict(datasets),
             "config": config, "seeds": list(seeds), "device": device_name(device),
-            "wall_time_s": round(float(wall_time_s), 2), "scale": scale}
+            "wall_time_s": round(float(wall_time_s), 2), "scale": scale, "environment": environment.describe()}

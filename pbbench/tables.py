@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pbbench import claims
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
 from pbbench.mpm_tables import MPM_TABLES
@@ -350,7 +351,9 @@ TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {
 MINISLOPE_NAMES = tuple(TABLES)
 TABLES.update(MPM_TABLES)  # table4, table7, table8, table9 (Newton/MPM, issue 7)
 FIGURES = ("fig-ambiguity", "fig-terrain")
-NAMES = tuple(TABLES) + FIGURES + ("all",)
+NAMES = tuple(TABLES) + FIGURES + ("claims", "all")
+PAPER_SEEDS = 5
+"""Training seeds of a paper-scale run: the t interval over n seeds needs n - 1 >= 4 to be usable."""
 
 
 def figure(name: str, ctx: RunContext, command: str) -> list[Path]:
@@ -411,8 +414,8 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
     gives the workers' wall times and the whole invocation's.
     """
     # `all` is the MiniSlope set (issue 5); the MPM tables need the GPU collection and run by name
-    names: Sequence[str] = MINISLOPE_NAMES + FIGURES if name == "all" else (name,)
-    n_seeds = seeds if seeds is not None else (3 if scale == "paper" else 1)
+    names: Sequence[str] = MINISLOPE_NAMES + FIGURES + ("claims",) if name == "all" else (name,)
+    n_seeds = seeds if seeds is not None else (PAPER_SEEDS if scale == "paper" else 1)
     kw = {"root": root} if root is not None else {}
     ctx = RunContext(scale=scale, seeds=tuple(range(n_seeds)), device=device, progress=progress, mpm_path=mpm_store,
                      **kw)
@@ -421,6 +424,10 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
     workers = _parallel(names, ctx, jobs) if jobs > 1 else None
     paths = []
     for n in names:
+        if n == "claims":  # from the leaderboards just written (or committed) at this scale
+            out = lb.output_dir(scale) if root is None else Path(root) / scale
+            paths.append(claims.write(out, command or f"pbbench run claims --scale {scale}"))
+            continue
         if n in FIGURES:
             paths += figure(n, ctx, command or f"pbbench run {n} --scale {scale}")
             continue
