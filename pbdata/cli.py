@@ -12,6 +12,7 @@ import sys
 from pbdata.errors import PbdataError
 
 SCALES = ("smoke", "paper", "large")
+EXIT_PARTIAL = 3  # `pbdata validate`: valid records, but fewer units than planned (1 is damage, 2 usage)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -24,7 +25,13 @@ def _parser() -> argparse.ArgumentParser:
     info.add_argument("--signal", action="store_true",
                       help="also report the matched panel's within-group R^2 of V and F (hidden oracle vs history)")
 
-    val = sub.add_parser("validate", help="check a store fully; exit 0, or print one line per problem and exit 1")
+    val = sub.add_parser(
+        "validate", help="check a store fully: exit 0 ok, 1 damaged (one line per problem), 3 partial",
+        description="Decode and check every committed record, episode digest and the content hash.",
+        epilog=f"exit status: 0 the store is whole and complete (or made before stores recorded their plan: "
+               f"'planned count unknown'); 1 it is damaged or invalid, one line per problem; "
+               f"{EXIT_PARTIAL} it is valid but partial (fewer units committed than planned, e.g. an "
+               "interrupted generate): rerun its `pbdata generate` command with --resume.")
     val.add_argument("store", help="path of a pbdata zarr store")
 
     view = sub.add_parser("view", help="write an episode as a rerun recording (.rrd) or open the viewer (viz extra)")
@@ -54,7 +61,8 @@ def _parser() -> argparse.ArgumentParser:
 def _common_generate_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="path of the zarr store to write")
     p.add_argument("--scale", choices=SCALES, default="smoke", help="smoke (seconds), paper (paper sizes), large (10x)")
-    p.add_argument("--seed", type=int, default=0, help="generation seed (same seed -> same content hash)")
+    p.add_argument("--seed", type=_non_negative, default=0,
+                   help="generation seed, an integer >= 0 (same seed -> same content hash)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true", help="continue an interrupted store made with the same flags")
     mode.add_argument("--overwrite", action="store_true", help="replace an existing pbdata store at --out")
@@ -72,6 +80,16 @@ def _positive(text: str) -> int:
     return value
 
 
+def _non_negative(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}; pass e.g. --seed 0")
+    return value
+
+
 def _summary(store) -> dict:
     idx = store.index()
     valid = idx["valid"].astype(bool)
@@ -84,6 +102,11 @@ def _summary(store) -> dict:
         "content_hash": store.content_hash,
         "records": store.n_records,
         "episodes": store.n_episodes,
+        "units": store.units_done,
+        "planned_units": store.planned_units,
+        "planned_records": store.planned_records,
+        "complete": store.complete,
+        "environment": store.meta.get("environment", []),
         "valid": int(valid.sum()),
         "invalid": int((~valid).sum()),
         "failure_reasons": {str(k): int(v) for k, v in idx.loc[~valid, "failure_reason"].value_counts().items()},
@@ -99,7 +122,16 @@ def _print_summary(s: dict) -> None:
     print(f"store           {s['path']}")
     print(f"schema version  {s['schema_version']}   generator {s['generator']}   code {s['code_version']}")
     print(f"content hash    {s['content_hash']}")
-    print(f"records         {s['records']} in {s['episodes']} segments: {s['valid']} valid, {s['invalid']} invalid")
+    print(f"records         {_records_line(s)} in {s['episodes']} segments: {s['valid']} valid, {s['invalid']} invalid")
+    if s["planned_units"] is None:
+        print(f"units           {s['units']:,} committed; planned count unknown (store made before plans were recorded)")
+    else:
+        state = "complete" if s["complete"] else "partial"
+        print(f"units           {s['units']:,} of {s['planned_units']:,} ({state})")
+    for env in s["environment"]:
+        first, stop = env["episodes"]
+        libs = ", ".join(f"{k} {v}" for k, v in env.get("versions", {}).items())
+        print(f"made with       segments {first}..{stop - 1}: {libs}; CPU {env.get('cpu') or '?'}")
     for reason, n in s["failure_reasons"].items():
         print(f"  invalid: {reason:<22} {n}")
     for title, key in (("material group", "by_material_group"), ("source", "by_source"), ("scenario", "by_scenario")):
@@ -111,6 +143,14 @@ def _print_summary(s: dict) -> None:
         print("within-group held-out R^2 (0 = a current-only model's best):")
         for k, v in s["signal"].items():
             print(f"  {k:<22} {v:.3f}")
+
+
+def _records_line(s: dict) -> str:
+    """'512 of 3,840 (partial: run with --resume)', '3840', or '512 (partial: ...)' when records are not planned."""
+    of = f" of {s['planned_records']:,}" if s["planned_records"] is not None else ""
+    if s["complete"] is False:
+        return f"{s['records']:,}{of} (partial: run with --resume)"
+    return str(s["records"])
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -126,12 +166,18 @@ def _run(args: argparse.Namespace) -> int:
         print(json.dumps(summary, indent=2)) if args.json else _print_summary(summary)
         return 0
     if args.command == "validate":
-        problems = Store.open(args.store).validate()
-        for line in problems:
+        store = Store.open(args.store)
+        problems = store.validate()
+        partial = store.partial_problem()
+        for line in problems + ([partial] if partial else []):
             print(line)
-        if not problems:
-            print(f"{args.store}: ok")
-        return 1 if problems else 0
+        if problems:
+            return 1
+        if partial:
+            return EXIT_PARTIAL
+        unknown = " (planned count unknown: made before stores recorded their plan)" if store.complete is None else ""
+        print(f"{args.store}: ok{unknown}")
+        return 0
     if args.command == "view":
         from pbdata.views import record_episode
 

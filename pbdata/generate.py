@@ -34,7 +34,7 @@ class Plan:
     config: Mapping[str, Any]
     """Full JSON-able config (resume refuses a store made with a different one)."""
     unit_count: int
-    """Number of work units."""
+    """Number of work units; recorded in the store as its plan, so a store cut short reads as partial."""
     make_unit: Callable[..., list[Episode]]
     """Deterministic: unit number -> episodes (episode ids must increase with units); with
     ``unit_checkpoints`` it also takes ``unit_dir=``."""
@@ -45,6 +45,9 @@ class Plan:
     made_on: Callable[[], Mapping[str, Any]] | None = None
     """Called once per run in the writing process: what the units are made on (e.g. the GPU);
     kept with the episodes it made (``Store.append(made_on=)``), outside the content hash."""
+    record_count: int | None = None
+    """Records of the whole plan when every unit's size is fixed (``pbdata info``: "512 of 3,840"),
+    else None."""
     unit_checkpoints: bool = False
     """make_unit(u, unit_dir) checkpoints a unit's partial work in unit_dir (``<out>.units/``) and
     continues from it, so a kill loses less than a unit (long GPU units: one MPM segment)."""
@@ -64,7 +67,8 @@ def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True
     pool = _pool(make_unit, workers) if workers > 1 and plan.unit_count > 1 else None
     try:
         store = Store.create(out, generator=plan.generator, config=plan.config, optional_fields=plan.optional_fields,
-                             hidden_fields=plan.hidden_fields, mode=mode)
+                             hidden_fields=plan.hidden_fields, mode=mode, planned_units=plan.unit_count,
+                             planned_records=plan.record_count)
     except BaseException:
         if pool is not None:
             pool.terminate()

@@ -5,9 +5,14 @@ Layout::
     STORE.zarr/
     ├── zarr.json              root attrs["pilebelief"]: format, schema_version, generator,
     │                          config, code_version, grid, fields, hidden_fields,
-    │                          committed {records, episodes}, content_hash, made_on
-    │                          (optional: [{episodes: [first, stop), device, ...}], what made
-    │                          them; outside the hash)
+    │                          planned {units, records} (what the generator set out to write;
+    │                          records null when unit sizes vary; absent in older stores),
+    │                          committed {records, episodes, units}, content_hash,
+    │                          environment [{episodes: [first, stop), versions {python, numpy,
+    │                          numba, zarr, torch, ...}, cpu, platform}] (the writing process,
+    │                          per run of episodes), made_on (optional: [{episodes: [first, stop),
+    │                          device, ...}], what the generator simulated them on); the last
+    │                          three lie outside the hash
     ├── records/<field>/       (N, *shape) one array per data field of pbdata.schema
     ├── hidden/<field>/        (N, ...) simulator state that models never receive
     └── episodes/
@@ -45,6 +50,7 @@ import pandas as pd
 import zarr
 from zarr.codecs import ZstdCodec
 
+from pbdata import environment
 from pbdata.errors import SchemaError, StoreError
 from pbdata.schema import (
     FIELD_BY_NAME,
@@ -80,6 +86,20 @@ def code_version() -> str:
     except (OSError, subprocess.SubprocessError):
         sha = ""
     return f"{__version__}+g{sha}" if sha else __version__
+
+
+def _extend_runs(runs: Sequence[Mapping], e0: int, e1: int, entry: Mapping) -> list[dict]:
+    """``runs`` ([{"episodes": [first, stop), ...}]) with episodes [e0, e1) described by ``entry``:
+    the last run grows when it ends at e0 with the same entry, else a new run is added."""
+    runs = [dict(r) for r in runs]
+    if "episodes" in entry:
+        raise ValueError("a run entry must not hold the key 'episodes' (the store writes that range)")
+    entry = json.loads(_canonical(entry))
+    if runs and runs[-1]["episodes"][1] == e0 and {k: v for k, v in runs[-1].items() if k != "episodes"} == entry:
+        runs[-1]["episodes"] = [runs[-1]["episodes"][0], e1]
+    else:
+        runs.append({"episodes": [e0, e1], **entry})
+    return runs
 
 
 def _canonical(obj: Any) -> str:
@@ -129,6 +149,19 @@ def _is_store(path: Path) -> bool:
     return FORMAT == doc.get("attributes", {}).get("pilebelief", {}).get("format")
 
 
+def _check_writable(path: Path) -> None:
+    """Raise StoreError unless ``path`` can be created: its nearest existing ancestor must be a
+    writable folder (checked first, so a bad --out leaves nothing behind)."""
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise StoreError(f"{path}: cannot be created, {parent} is a file and not a folder; choose another --out")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise StoreError(f"{path}: cannot be created, {parent} is not writable; choose another --out "
+                         "or make that folder writable")
+
+
 class Store:
     """A transition store. ``Store.open`` reads; ``Store.create`` returns a writer."""
 
@@ -139,6 +172,7 @@ class Store:
         self.writable = writable
         self._lock = lock
         self._arrays: dict[str, zarr.Array] = {}
+        self._env: dict | None = None  # this writer's environment.describe(), read once
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -229,16 +263,22 @@ class Store:
         hidden_fields: Mapping[str, tuple[str, Sequence[int]]] | None = None,
         grid: CropGrid | None = None,
         mode: str = "create",
+        planned_units: int | None = None,
+        planned_records: int | None = None,
     ) -> Store:
         """Create (or resume, or overwrite) a store and return it open for appending.
 
         mode: ``create`` refuses an existing path; ``resume`` reopens a store made with the
         same generator, config and fields and cuts off any uncommitted tail; ``overwrite``
         replaces an existing pbdata store (never a directory that is not one).
+        planned_units / planned_records: what the writer sets out to commit (``units_done``
+        counts against the first), so a store cut short reads as partial; records may be None
+        when unit sizes vary.
         """
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
         path = Path(path)
+        _check_writable(path)
         grid = grid or CropGrid()
         fields = list(REQUIRED_FIELDS) + sorted(optional_fields)
         for name in optional_fields:
@@ -257,6 +297,9 @@ class Store:
             "committed": {"records": 0, "episodes": 0, "units": 0},
             "content_hash": content_hash([]),
         }
+        if planned_units is not None:
+            meta["planned"] = {"units": int(planned_units),
+                               "records": None if planned_records is None else int(planned_records)}
         if path.exists():
             if mode == "create":
                 raise StoreError(f"{path}: already exists; pass --resume to continue it or --overwrite to replace it")
@@ -329,6 +372,9 @@ class Store:
         group = zarr.open_group(zarr.storage.LocalStore(path), mode="r+")
         store = cls(path, group, old.meta, writable=True, lock=lock)
         store._truncate_tail()
+        if "planned" in meta and "planned" not in store.meta:  # a store made before plans were recorded
+            store.meta = dict(store.meta, planned=meta["planned"])
+            group.attrs["pilebelief"] = store.meta
         return store
 
     def _truncate_tail(self) -> None:
@@ -363,7 +409,9 @@ class Store:
 
         ``units_done`` records a generator's progress in the same atomic commit. ``made_on``
         (JSON-able, e.g. the GPU and library versions that simulated them) is kept per run of
-        consecutive episodes in ``meta["made_on"]``: [{"episodes": [first, stop), ...}, ...].
+        consecutive episodes in ``meta["made_on"]``: [{"episodes": [first, stop), ...}, ...];
+        this process's ``pbdata.environment.describe()`` (library versions, CPU model) is kept the
+        same way in ``meta["environment"]``.
         """
         if not self.writable:
             raise StoreError(f"{self.path}: opened read-only; use Store.create(..., mode='resume') to append")
@@ -401,18 +449,17 @@ class Store:
             "units": self.units_done if units_done is None else int(units_done),
         }
         meta["content_hash"] = content_hash(all_digests)
+        e1 = e0 + len(episodes)
         if made_on is not None:
-            runs = [dict(r) for r in meta.get("made_on", [])]
-            if "episodes" in made_on:
-                raise ValueError("made_on must not hold the key 'episodes' (the store writes that range)")
-            entry = json.loads(_canonical(made_on))
-            if runs and runs[-1]["episodes"][1] == e0 and {k: v for k, v in runs[-1].items() if k != "episodes"} == entry:
-                runs[-1]["episodes"] = [runs[-1]["episodes"][0], e0 + len(episodes)]
-            else:
-                runs.append({"episodes": [e0, e0 + len(episodes)], **entry})
-            meta["made_on"] = runs
+            meta["made_on"] = _extend_runs(meta.get("made_on", []), e0, e1, made_on)
+        meta["environment"] = _extend_runs(meta.get("environment", []), e0, e1, self._environment())
         self._group.attrs["pilebelief"] = meta  # the commit point: one atomic zarr.json rename
         self.meta = meta
+
+    def _environment(self) -> dict:
+        if self._env is None:  # once per writer: /proc and package metadata cost milliseconds a commit
+            self._env = environment.describe()
+        return self._env
 
     def _check_episode_fields(self, data: Mapping, hidden: Mapping) -> None:
         if set(data) != set(self.meta["fields"]):
@@ -458,6 +505,35 @@ class Store:
     def units_done(self) -> int:
         """Generator work units committed so far (see pbdata.generate)."""
         return int(self.meta["committed"].get("units", 0))
+
+    @property
+    def planned_units(self) -> int | None:
+        """Units the writer set out to commit; None for a store made before plans were recorded."""
+        planned = self.meta.get("planned")
+        return None if planned is None else int(planned["units"])
+
+    @property
+    def planned_records(self) -> int | None:
+        """Records of the whole plan; None when unknown (unit sizes vary, or no plan recorded)."""
+        planned = self.meta.get("planned") or {}
+        return None if planned.get("records") is None else int(planned["records"])
+
+    @property
+    def complete(self) -> bool | None:
+        """True when every planned unit is committed, False for a partial store, None when unknown."""
+        planned = self.planned_units
+        return None if planned is None else self.units_done >= planned
+
+    def partial_problem(self) -> str | None:
+        """One line saying that the store is partial and how to finish it, or None."""
+        if self.complete is not False:
+            return None
+        of = f" of {self.planned_records:,}" if self.planned_records is not None else ""
+        cfg = self.config
+        made = ", ".join(f"{k} {cfg[k]}" for k in ("scale", "seed") if k in cfg)
+        return (f"{self.path}: partial store: {self.n_records:,}{of} records, {self.units_done:,} of "
+                f"{self.planned_units:,} units ({self.meta['generator']}{', ' + made if made else ''}); "
+                "finish it by rerunning its `pbdata generate` command with --resume")
 
     @property
     def content_hash(self) -> str:

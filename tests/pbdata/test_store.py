@@ -241,3 +241,68 @@ def test_import_pbdata_loads_no_heavy_backend():
             "print(sorted(m for m in ('torch', 'newton', 'warp', 'rerun') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_planned_units_mark_a_store_partial_until_every_unit_is_committed(tmp_path, rng):
+    """A store made with a plan is partial (one line naming the fix) until units_done reaches it."""
+    path = tmp_path / "s.zarr"
+    with Store.create(path, generator="test", config={"k": 1}, hidden_fields=HIDDEN, planned_units=2,
+                      planned_records=5) as s:
+        s.append([make_episode(rng, 0, 3)], units_done=1)
+    store = Store.open(path)
+    assert (store.planned_units, store.planned_records, store.complete) == (2, 5, False)
+    assert "partial store: 3 of 5 records, 1 of 2 units" in store.partial_problem()
+    assert "--resume" in store.partial_problem()
+    with Store.create(path, generator="test", config={"k": 1}, hidden_fields=HIDDEN, mode="resume",
+                      planned_units=2, planned_records=5) as s:
+        s.append([make_episode(rng, 1, 2)], units_done=2)
+    store = Store.open(path)
+    assert store.complete is True and store.partial_problem() is None and store.validate() == []
+
+
+def test_store_without_a_plan_opens_with_an_unknown_plan_and_resume_records_it(tmp_path, rng):
+    """Stores written before plans were recorded still open (plan unknown); a resume adds the plan."""
+    path = tmp_path / "s.zarr"
+    old = _write(path, [make_episode(rng, 0, 2)])
+    assert "planned" not in old.meta
+    assert (old.planned_units, old.planned_records, old.complete, old.partial_problem()) == (None, None, None, None)
+    with Store.create(path, generator="test", config={"k": 1}, hidden_fields=HIDDEN, mode="resume", planned_units=3):
+        pass
+    assert Store.open(path).complete is False
+
+
+def test_environment_is_recorded_per_run_of_episodes_outside_the_hash(tmp_path, rng):
+    """Meta names python, numpy, numba, zarr, torch and the CPU model; the content hash ignores it."""
+    eps = [make_episode(np.random.default_rng(i), i, 2) for i in range(3)]
+    a = _write(tmp_path / "a.zarr", eps)
+    (env,) = a.meta["environment"]
+    assert env["episodes"] == [0, 3] and env["cpu"]
+    assert {"python", "numpy", "numba", "zarr", "torch"} <= set(env["versions"])
+    meta = json.loads((tmp_path / "a.zarr" / "zarr.json").read_text())
+    meta["attributes"]["pilebelief"]["environment"][0]["cpu"] = "Another CPU"
+    (tmp_path / "a.zarr" / "zarr.json").write_text(json.dumps(meta))
+    again = Store.open(tmp_path / "a.zarr")
+    assert again.content_hash == a.content_hash and again.validate() == []
+
+
+def test_create_under_a_file_is_refused_and_writes_nothing(tmp_path):
+    """An --out whose parent is a regular file fails in one line (for root too), leaving nothing."""
+    (tmp_path / "afile").write_text("x")
+    before = sorted(os.listdir(tmp_path))
+    for out in (tmp_path / "afile" / "s.zarr", tmp_path / "afile" / "deeper" / "s.zarr"):
+        with pytest.raises(StoreError, match=r"afile is a file and not a folder; choose another --out"):
+            Store.create(out, generator="test", config={})
+    assert sorted(os.listdir(tmp_path)) == before and (tmp_path / "afile").read_text() == "x"
+
+
+@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root may write to a 0o500 folder")
+def test_create_under_a_read_only_folder_is_refused(tmp_path):
+    """An --out in a folder without write permission fails in one line, leaving nothing."""
+    ro = tmp_path / "ro"
+    ro.mkdir(mode=0o500)
+    try:
+        with pytest.raises(StoreError, match="is not writable; choose another --out"):
+            Store.create(ro / "s.zarr", generator="test", config={})
+        assert os.listdir(ro) == []
+    finally:
+        ro.chmod(0o700)

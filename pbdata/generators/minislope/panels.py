@@ -124,6 +124,8 @@ def plan(panel: str, scale: str = "smoke", seed: int = 0, cfg=None, split_sizes:
     from pbdata.generate import Plan
     from pbdata.generators.minislope.config import MiniSlopeConfig
 
+    if not isinstance(seed, int) or seed < 0:  # numpy seeds the unit generators with non-negative ints
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     cfg = cfg or MiniSlopeConfig()
     split_sizes = dict(split_sizes) if split_sizes is not None else sizes(panel, scale)
     units, per_unit = _units(panel, split_sizes)
@@ -138,11 +140,24 @@ def plan(panel: str, scale: str = "smoke", seed: int = 0, cfg=None, split_sizes:
         generator=f"minislope/{panel}",
         config={"panel": panel, "scale": scale, "seed": seed, "sizes": split_sizes, "minislope": cfg.to_dict()},
         unit_count=len(units),
+        record_count=_record_count(panel, units),
         make_unit=make_unit,
         hidden_fields=hidden_fields(panel in ("decision", "ambiguity")),
         optional_fields=("split",) + (("candidate_action", "candidate_outcome") if panel in ("decision", "ambiguity") else ()),
         batch_units=8 if panel in ("ablation", "tiles", "decision") else 16,
     )
+
+
+def _record_count(panel: str, units: list[tuple[str, int]]) -> int | None:
+    """Records the units will write (the unit builders below fix them), or None when they vary."""
+    matched = GROUP_SIZE * (HISTORY_SCOOPS + 1)  # variants x (history + target)
+    per_unit = {"sequential": SEQUENTIAL_SCOOPS, "ablation": matched, "tiles": matched, "decision": matched,
+                "rollout": ROLLOUT_SCOOPS, "ambiguity": 2 * (HISTORY_SCOOPS + 1)}
+    if panel == "revisit":  # val: first + gap elsewhere + target at gaps 1 and 20; train gaps are drawn
+        if any(split != "val" for split, _ in units):
+            return None
+        return len(units) * sum(gap + 2 for gap in REVISIT_GAPS)
+    return len(units) * per_unit[panel]
 
 
 def _units(panel: str, split_sizes: dict[str, int]) -> tuple[list[tuple[str, int]], int]:

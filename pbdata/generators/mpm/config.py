@@ -313,6 +313,8 @@ class MpmConfig:
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
             raise ValueError(f"scale must be one of {SCALES}, got {self.scale!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:  # numpy SeedSequence entropy is non-negative
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
         from pbdata.generators.mpm.materials import GROUPS
 
         for i, s in enumerate(self.segments):

@@ -66,6 +66,8 @@ def test_config_round_trips_and_rejects_bad_values():
         ControllerConfig(depth_m=(0.5, 0.1))
     with pytest.raises(ValueError, match="unknown keys"):
         type(cfg).from_dict({**cfg.to_dict(), "bogus": 1})
+    with pytest.raises(ValueError, match="seed must be an integer >= 0, got -1"):
+        config_for_scale("smoke", seed=-1)
 
 
 def test_lattice_fills_the_pile_at_the_reference_particle_volume():
