@@ -22,6 +22,7 @@ from pbbench.train import (
     matched_loss,
     residual_step,
     save_checkpoint,
+    seeded_model,
     train_history,
     train_local,
     train_models,
@@ -200,15 +201,25 @@ def smoke_panel(tmp_path_factory) -> TensorData:
 
 
 def test_short_training_on_a_smoke_panel_lowers_the_loss_for_every_model(tmp_path, smoke_panel):
-    """A short run of all four models on the MiniSlope smoke panel lowers each one's loss; checkpoints are written."""
-    data = smoke_panel
-    cfg = TrainConfig(**SMOKE, residual_lr=3e-3, rollout_lr=1e-3)
+    """A short run of all four models on 16 smoke-panel records lowers each one's loss below its
+    seeded initialisation; checkpoints are written."""
+    # 16 records (one matched group, histories of 0..3 events), one update per epoch: 30 steps
+    # memorise them. On the full 96-record panel the history models' in-sample gain at smoke
+    # epochs was 0.03..0.4 % (spread over 10 seeds), too close to zero to assert.
+    data = TensorData({k: v[:16] for k, v in smoke_panel.tensors.items()})
+    cfg = TrainConfig(local_epochs=30, residual_epochs=30, rollout_epochs=1, local_lr=1e-2, residual_lr=3e-3,
+                      rollout_lr=1e-3)
     models = train_models(cfg, data, out_dir=tmp_path)
-    fresh_local = build_model("local")
+    fresh_local = seeded_model("local", cfg)
     fresh_local.prior.set_outcome_normalisation(*data.outcome_stats())
+    # trained / initial loss, spread over 10 training seeds on this panel (seed 0): local 0.79..0.84,
+    # pilebelief 0.71..0.81, convgru 0.62..0.71, transformer 0.66..0.85; over 10 panel seeds with
+    # their training seeds: local 0.68..0.91, pilebelief 0.72..0.89, convgru 0.55..0.93,
+    # transformer 0.64..0.88; the worst of these 20 runs, 0.93, is far from 1. (residual_lr 1e-2 made
+    # the transformer's loss turn back up, to 0.97 on one seed.)
     assert evaluate(models["local"], data)["loss_total"] < evaluate(fresh_local, data)["loss_total"]
     for name in HISTORY:
-        before = evaluate(build_model(name, models["local"].prior), data)["loss_total"]
+        before = evaluate(seeded_model(name, cfg, models["local"].prior), data)["loss_total"]
         assert evaluate(models[name], data)["loss_total"] < before, name
         assert (tmp_path / name / "seed0" / "model.pt").exists()
 
