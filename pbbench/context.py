@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 
 from pbbench.leaderboard import RUNS
+from pbbench.protocols import require_store
+from pbdata.errors import PbdataError
 from pbdata.store import Store
 
 SMOKE_EPOCH_SCALE = 0.06  # smoke runs: every training stage keeps >= 1 epoch
@@ -69,8 +71,11 @@ class RunContext:
                 complete = store.units_done == plan.unit_count and store.config == json.loads(json.dumps(plan.config))
             except StoreError:
                 store, complete = None, False
+            if store is not None:  # a foreign store here would otherwise be resumed or scored
+                require_store(store, plan.generator, f"panel {panel!r} of `pbbench run`", whole=False)
             if not complete:
                 store = generate.run(plan, path, mode="resume" if path.exists() else "create", progress=self.progress)
+            require_store(store, plan.generator, f"panel {panel!r} of `pbbench run`")
             self._stores[panel] = store
         return self._stores[panel]
 
@@ -94,7 +99,9 @@ class RunContext:
             if not path.exists():
                 raise StoreError(f"{path}: no MPM store; make one with `pbdata generate mpm --scale {self.scale} "
                                  f"--out {path}` (paper scale on a GPU, docs/mpm.md) or pass --mpm-store PATH")
-            self._stores["mpm"] = Store.open(path)
+            store = Store.open(path)
+            require_store(store, "mpm/", "table4, table7, table8 and table9")
+            self._stores["mpm"] = store
         return self._stores["mpm"]
 
     def records(self, panel: str, split: str, targets_only: bool = True) -> np.ndarray:
@@ -151,9 +158,42 @@ class RunContext:
         return result
 
 
+class RunError(PbdataError):
+    """A run's flags cannot be honoured here (e.g. a device this machine lacks); printed as one line."""
+
+
 def device_key(device: str) -> str:
     """Canonical torch device name for cache keys: "cpu", "cuda:0" (for "cuda" too), ..."""
     import torch
 
-    d = torch.device(device)
+    try:
+        d = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise RunError(f"--device {device}: not a torch device; use --device cpu, or cuda / cuda:N on a machine with "
+                       "an NVIDIA GPU") from None
     return d.type if d.type == "cpu" else f"{d.type}:{d.index or 0}"
+
+
+def check_device(device: str) -> str:
+    """``device_key(device)`` if this machine can run on it, else RunError naming the fix.
+
+    Checked before any data or result is written, so a run that cannot start leaves nothing behind.
+    """
+    import torch
+
+    key = device_key(device)
+    kind, _, index = key.partition(":")
+    if kind == "cpu":
+        return key
+    if kind == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise RunError(f"--device {device}: this machine has no CUDA device (or torch was built without "
+                           "CUDA); use --device cpu")
+        if int(index) >= count:
+            raise RunError(f"--device {device}: this machine has {count} CUDA device(s), cuda:0..cuda:{count - 1}; "
+                           "pick one of those")
+        return key
+    if kind == "mps" and torch.backends.mps.is_available():
+        return key
+    raise RunError(f"--device {device}: pbbench runs on cpu or cuda[:N] (no {kind} device here); use --device cpu")

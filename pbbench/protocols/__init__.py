@@ -1,1 +1,25 @@
 """Evaluation protocols of the paper's tables; each a module (SPEC §7)."""
+
+from __future__ import annotations
+
+
+def require_store(store, generator: str, needed_by: str, whole: bool = True) -> None:
+    """Raise StoreError unless ``store`` was made by ``generator`` and (``whole``) holds its whole plan.
+
+    generator: a store's exact generator ("minislope/tiles": generator and panel), or a prefix
+    ending in "/" ("mpm/": any MPM preset). A store made before plans were recorded passes the
+    completeness check (its plan is unknown); a partial one never does, since its targets are a
+    prefix of the plan's and its scores would not be the protocol's.
+    """
+    from pbdata.errors import StoreError
+
+    made_by = store.meta.get("generator", "")
+    fits = made_by.startswith(generator) if generator.endswith("/") else made_by == generator
+    if not fits:
+        want = f"{generator}*" if generator.endswith("/") else generator
+        make = ("`pbdata generate mpm --out PATH`" if generator.startswith("mpm")
+                else f"`pbdata generate minislope --panel {generator.split('/', 1)[1]} --out PATH`")
+        raise StoreError(f"{store.path}: a store of generator {made_by!r}, not {want} (required by {needed_by}); "
+                         f"pass one made with {make}")
+    if whole and (partial := store.partial_problem()) is not None:
+        raise StoreError(f"{partial}; refusing to score it for {needed_by}")

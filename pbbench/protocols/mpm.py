@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from pbbench.protocols import require_store
 from pbbench.stats import paired_bootstrap_ci
 
 GROUP_COLUMNS = ("material_group", "source", "scenario", "scene_seed")
@@ -117,6 +118,7 @@ def train_fold(store, train_records: np.ndarray, seed: int, device: str = "cpu",
     from pbbench.train import TensorData, TrainConfig, configure_torch, save_checkpoint, train_history, train_local
     from pbdata.dataset import TransitionView
 
+    require_store(store, "mpm/", "the MPM protocol")
     cfg = TrainConfig(seed=seed, device=device, epoch_scale=epoch_scale, model_configs={"pilebelief": MPM_MODEL},
                       **MPM_TRAIN)
     configure_torch(cfg)
@@ -143,6 +145,7 @@ def target_errors(model, store, records: np.ndarray, window: str, device: str = 
     from pbbench.data import to_torch
     from pbdata.dataset import TransitionView
 
+    require_store(store, "mpm/", "the MPM protocol")
     model.eval()
     view = TransitionView(store, records, window=window, k=K)
     rows = []

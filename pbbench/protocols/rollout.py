@@ -12,13 +12,14 @@ import torch
 
 from pbbench.data import to_torch
 from pbbench.models.base import obs_from_batch, rollout
-from pbbench.protocols import metrics
+from pbbench.protocols import metrics, require_store
 from pbdata.dataset import TransitionView
 from pbdata.store import Store
 
 
 def episode_steps(store: Store, steps: int = 5) -> list[np.ndarray]:
     """Record numbers per step: a list of ``steps`` arrays (E,) over episodes with enough scoops."""
+    require_store(store, "minislope/rollout", "the rollout protocol")
     idx = store.index()
     sizes = idx.groupby("episode_id").size()
     eps = sizes.index[sizes >= steps].to_numpy()

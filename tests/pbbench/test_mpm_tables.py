@@ -15,6 +15,7 @@ from pbbench import tables
 from pbbench.data import to_torch
 from pbbench.protocols import mpm
 from pbdata.dataset import TransitionView
+from pbdata.errors import StoreError
 from pbdata.schema import Episode, Record
 from pbdata.store import Store
 
@@ -39,7 +40,7 @@ def mpm_path(tmp_path_factory):
         for source, wave in (("mpm-10m-a", "initial"), ("mpm-15m", "added")):
             eps.append(_episode(rng, eid, g, source, wave))
             eid += 1
-    with Store.create(path, generator="test-mpm", config={"scale": "test"}, hidden_fields=HIDDEN) as s:
+    with Store.create(path, generator="mpm/test", config={"scale": "test"}, hidden_fields=HIDDEN) as s:
         s.append(eps)
     return path
 
@@ -78,6 +79,47 @@ def test_missing_mpm_store_is_a_one_line_error(tmp_path):
     assert r.returncode == 1
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "no MPM store" in lines[0] and "pbdata generate mpm" in lines[0]
+
+
+def _pbbench(*args, runs):
+    import os
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "pbbench.cli", *args], capture_output=True, text=True,
+                          env=os.environ | {"PBBENCH_RUNS": str(runs)})
+
+
+def test_a_store_of_another_generator_is_refused(tmp_path):
+    """table4 on a MiniSlope store is one line naming both generators and the fix, exit 1, nothing written."""
+    rng = np.random.default_rng(0)
+    path = tmp_path / "rollout.zarr"
+    with Store.create(path, generator="minislope/rollout", config={}, hidden_fields=HIDDEN) as s:
+        s.append([_episode(rng, 0, 1400, "mpm-10m-a", "initial")])
+    runs = tmp_path / "runs"
+    for name in ("table4", "table7", "table8", "table9"):
+        r = _pbbench("run", name, "--mpm-store", str(path), "--no-progress", runs=runs)
+        assert r.returncode == 1
+        (line,) = r.stderr.strip().splitlines()
+        assert "generator 'minislope/rollout', not mpm/*" in line and "pbdata generate mpm" in line
+    assert not runs.exists()
+    with pytest.raises(StoreError, match="not mpm/"):
+        mpm.target_errors(None, Store.open(path), np.arange(1), "recent")
+
+
+def test_a_partial_mpm_store_is_refused(tmp_path):
+    """An MPM store short of its planned segments is one line (partial, --resume), exit 1, nothing written."""
+    rng = np.random.default_rng(0)
+    path = tmp_path / "mpm.zarr"
+    with Store.create(path, generator="mpm/test", config={"scale": "test"}, hidden_fields=HIDDEN,
+                      planned_units=4) as s:
+        s.append([_episode(rng, 0, 1400, "mpm-10m-a", "initial")], units_done=1)
+    runs = tmp_path / "runs"
+    r = _pbbench("run", "table4", "--mpm-store", str(path), "--no-progress", runs=runs)
+    assert r.returncode == 1
+    (line,) = r.stderr.strip().splitlines()
+    assert "partial store: 6 records, 1 of 4 units" in line and "--resume" in line and "refusing to score" in line
+    assert not runs.exists()
 
 
 @pytest.fixture(scope="module")
@@ -138,7 +180,7 @@ def test_future_and_out_of_window_outcomes_change_no_prediction(fold_models, mpm
             recs.append(Record(values, {k: store.read_hidden(k, [r])[0] for k in store.hidden_fields}))
         eps.append(Episode(recs))
     path = tmp_path / "perturbed.zarr"
-    with Store.create(path, generator="test-mpm", config={"scale": "test"}, hidden_fields=HIDDEN) as s:
+    with Store.create(path, generator="mpm/test", config={"scale": "test"}, hidden_fields=HIDDEN) as s:
         s.append(eps)
     after = _predict(models["Recent three"], Store.open(path), target, "recent")
     assert torch.equal(before.delta_m, after.delta_m) and torch.equal(before.outcome, after.outcome)
