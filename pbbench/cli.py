@@ -20,7 +20,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("name", help="table or figure name; `pbbench run --list` prints them")
     run.add_argument("--scale", choices=SCALES, default="smoke", help="smoke (minutes on a CPU) | paper | large")
     run.add_argument("--seeds", type=_positive, default=None, help="training seeds (default: 3 at paper scale, 1 at smoke)")
-    run.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda")
+    run.add_argument("--device", default="cpu", help="torch device: cpu, or cuda / cuda:N on a machine with a GPU")
     run.add_argument("--jobs", type=_positive, default=1,
                      help="processes that train and evaluate independent (group, seed) tasks in parallel")
     run.add_argument("--mpm-store", metavar="PATH", help="Newton/MPM store of table4/7/8/9 (default data/mpm.zarr at paper scale)")
@@ -47,10 +47,12 @@ def _positive(text: str) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from pbbench import tables
+    from pbbench.context import check_device
 
     if args.name not in tables.NAMES:
         print(f"pbbench: error: unknown table {args.name!r}; valid: {', '.join(tables.NAMES)}", file=sys.stderr)
         return 2
+    check_device(args.device)  # before any data, checkpoint or leaderboard is written
     command = "pbbench " + " ".join(args.argv)  # the exact command, for provenance
     for path in tables.run(args.name, scale=args.scale, seeds=args.seeds, device=args.device,
                            progress=not args.no_progress, command=command, jobs=args.jobs,
@@ -66,6 +68,10 @@ def _perf(args: argparse.Namespace) -> int:
             print(f"pbbench: error: {flag} applies to `pbbench perf {target}` only; drop it for {args.target}",
                   file=sys.stderr)
             return 2
+    if args.device is not None:
+        from pbbench.context import check_device
+
+        check_device(args.device)
     if args.target == "minislope":
         from pbdata.generators.minislope.perf import measure
 

@@ -152,3 +152,37 @@ def test_cached_results_are_keyed_by_device(tmp_path):
     assert cpu.cached("t", [1], lambda: {"v": 99}) == {"v": 1}  # reused on the same device
     assert RunContext(root=tmp_path, device="cuda").cached("t", [1], lambda: {"v": 2}) == {"v": 2}
     assert RunContext(root=tmp_path, device="cuda:0").cached("t", [1], lambda: {"v": 3}) == {"v": 2}
+
+
+@pytest.mark.parametrize("device", ["tpu", "cuda", "cuda:7"])
+def test_a_device_this_machine_lacks_is_one_line_and_writes_nothing(tmp_path, device):
+    """--device tpu (not a torch device) and --device cuda without CUDA: one line naming the fix, exit 1."""
+    import os
+
+    import torch
+
+    if device.startswith("cuda") and torch.cuda.device_count() > 7:
+        pytest.skip("this machine has that CUDA device")
+    runs = tmp_path / "runs"
+    r = subprocess.run([sys.executable, "-m", "pbbench.cli", "run", "table1", "--device", device, "--no-progress"],
+                       capture_output=True, text=True, env=os.environ | {"PBBENCH_RUNS": str(runs)})
+    assert r.returncode == 1
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith(f"pbbench: error: --device {device}: ") and ("--device cpu" in line or "pick one" in line)
+    assert not runs.exists()
+
+
+def test_a_foreign_store_at_a_panel_path_is_refused(tmp_path):
+    """A store of another panel where the tiles panel belongs is refused, not resumed or scored."""
+    import numpy as np
+    from conftest import HIDDEN, make_episode
+
+    from pbbench.context import RunContext
+    from pbdata.errors import StoreError
+    from pbdata.store import Store
+
+    path = tmp_path / "data" / "smoke" / "tiles-seed0.zarr"
+    with Store.create(path, generator="minislope/rollout", config={}, hidden_fields=HIDDEN) as s:
+        s.append([make_episode(np.random.default_rng(0), 0, 2)])
+    with pytest.raises(StoreError, match="generator 'minislope/rollout', not minislope/tiles"):
+        RunContext(root=tmp_path, progress=False).store("tiles")
