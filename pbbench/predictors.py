@@ -41,7 +41,8 @@ def checkpoint_predictor(path: str | Path, device: str = "cpu") -> CheckpointPre
                                 "runs/<scale>/ckpt/<key>/<model>/seed<s>/model.pt")
     try:
         return CheckpointPredictor(path, device)
-    except ValueError:
-        raise
-    except Exception as e:  # a corrupt or foreign file: torch.load / unpickling errors
-        raise ValueError(f"{path}: not a pbbench checkpoint ({type(e).__name__}: {e})") from None
+    except Exception as e:  # a corrupt or foreign file: torch.load, unpickling or format errors
+        # torch's own message for a damaged file is long or misleading ("invalid literal for int()"),
+        # so name the file, the kind of failure and the fix instead
+        raise ValueError(f"{path}: damaged or not a pbbench checkpoint ({type(e).__name__} while loading it); "
+                         "pass a model.pt that `pbbench run` wrote under runs/<scale>/ckpt/") from None

@@ -144,3 +144,16 @@ def test_out_under_a_file_is_one_line_and_writes_nothing(tmp_path):
         "not a folder; choose another --out"]
     assert sorted(os.listdir(tmp_path)) == ["afile"]
 
+
+@pytest.mark.parametrize("content", [b"garbage123\n", b"PK\x03\x04junk", b""])
+def test_view_model_on_a_corrupt_checkpoint_is_one_line(store_path, tmp_path, content):
+    """A damaged --model file: one line naming the file and the fix (no torch internals), exit 1, no .rrd."""
+    pytest.importorskip("torch")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(content)
+    out = tmp_path / "x.rrd"
+    r = pbdata("view", str(store_path), "--episode", "1", "--model", str(bad), "--out", str(out))
+    assert r.returncode == 1
+    (line,) = r.stderr.strip().splitlines()
+    assert f"{bad}: damaged or not a pbbench checkpoint" in line and "pbbench run" in line
+    assert "invalid literal" not in line and not out.exists()
