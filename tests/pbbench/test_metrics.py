@@ -47,10 +47,16 @@ def test_decision_scores_by_hand():
 
 
 def test_bootstrap_interval_covers_known_mean():
-    """On N(2, 1) samples of 400, the 95 % interval holds 2 and has width near 2*1.96/20."""
-    x = np.random.default_rng(0).normal(2.0, 1.0, 400)
+    """On 400 samples standardised to mean 2 and s.d. 1, the 95 % interval holds 2 and has width near 2*1.96/20."""
+    # Standardised, so the interval's centre is 2 by construction: on raw N(2, 1) draws, 2 falls
+    # outside the interval for about 1 data seed in 20 (seed 7 among 0..9). Spread over 10 seeds s
+    # (default_rng(s) data, bootstrap seed s): (2 - lo) / (hi - lo) 0.48..0.51, width / (2*1.96/20)
+    # 0.987..1.017.
+    z = np.random.default_rng(0).normal(2.0, 1.0, 400)
+    x = 2.0 + (z - z.mean()) / z.std()
     mean, lo, hi = bootstrap_ci(x, replicates=4000)
+    assert mean == pytest.approx(2.0)
     assert lo < 2.0 < hi
-    assert hi - lo == pytest.approx(2 * 1.96 / 20, rel=0.15)
+    assert hi - lo == pytest.approx(2 * 1.96 / 20, rel=0.05)
     m, lo2, hi2 = paired_bootstrap_ci(x + 1.0, x)
     assert m == pytest.approx(1.0) and lo2 == pytest.approx(1.0) and hi2 == pytest.approx(1.0)
