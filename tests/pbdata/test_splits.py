@@ -46,8 +46,9 @@ def test_segment_split_keeps_groups_whole_and_is_deterministic(store):
     assert set(split) == {"train", "dev", "test"}
     np.testing.assert_array_equal(split, splits.segment_split(idx, seed=3))
     assert not np.array_equal(split, splits.segment_split(idx, seed=4))
-    frac = (split == "train").mean()
-    assert 0.55 < frac < 0.85
+    # 12 scene seeds of 16 records each; greedy filling of 0.7 / 0.15 / 0.15 gives 8 / 2 / 2 groups
+    # for every seed (an integer count, so no margin is needed)
+    assert [int((split == n).sum()) for n in ("train", "dev", "test")] == [128, 32, 32]
 
 
 def test_check_grouping_rejects_a_straddling_split(store):
