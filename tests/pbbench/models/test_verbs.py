@@ -221,8 +221,10 @@ def test_write_refreshes_and_advances_world_height(models, batch):
         post = render_obs(b1, ev.transform)
     known = post.valid & ev.valid
     err = (post.height_m - (ev.height_m + ev.deformation_m)).abs()[known]
+    # nearest-cell averaging of a noisy random crop; spread over random_batch seeds 0..9: known
+    # fraction 0.944..0.956, median error 0.036..0.041 m
     assert known.float().mean() > 0.8
-    assert err.median() < 0.1  # nearest-cell averaging of a noisy random crop
+    assert err.median() < 0.1
     assert not b1.world_known[:, 0, 0, 0].any()  # the world corner was never observed
     # imagined events are counted separately from measured ones
     pred = model.predict(Obs(ev.height_m, ev.valid, ev.transform), ev.action, b1)

@@ -115,6 +115,8 @@ def test_tiny_scene_settles_with_floor_force_equal_to_weight(newton_ok):
     cfg = _tiny_cfg()
     scene = build_scene(cfg, cfg.segments[0], scene_seed(0, cfg.segments[0]))
     info = scene.settle()
+    # spread over scene seeds 0..9 (warp CPU): floor force / M g 0.99997..1.00004, speed quantile
+    # 0.00006..0.0023 m/s against 0.05 m/s; every seed settled at the first check (0.3 s)
     assert abs(info["floor_force_ratio"] - 1.0) <= 0.01
     assert info["speed_mps"] <= cfg.scene.settle_speed_mps
     assert info["max_speed_mps"] >= info["speed_mps"]
