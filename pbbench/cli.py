@@ -19,7 +19,7 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="reproduce a paper table or figure (table1..table9, fig-*, all)")
     run.add_argument("name", help="table or figure name; `pbbench run --list` prints them")
     run.add_argument("--scale", choices=SCALES, default="smoke", help="smoke (minutes on a CPU) | paper | large")
-    run.add_argument("--seeds", type=_positive, default=None, help="training seeds (default: 3 at paper scale, 1 at smoke)")
+    run.add_argument("--seeds", type=_positive, default=None, help="training seeds (default: 5 at paper scale, 1 at smoke)")
     run.add_argument("--device", default="cpu", help="torch device: cpu, or cuda / cuda:N on a machine with a GPU")
     run.add_argument("--jobs", type=_positive, default=1,
                      help="processes that train and evaluate independent (group, seed) tasks in parallel")
