@@ -103,7 +103,7 @@ def table4(ctx: RunContext) -> tuple[list[lb.Row], dict]:
 
 
 def table7(ctx: RunContext) -> tuple[list[lb.Row], dict]:
-    """Per held-out material group, and the paired differences over materials (10,000 replicates)."""
+    """Per held-out material group, and the paired differences with their t interval over materials."""
     errors = fold_errors(ctx)
     rows = []
     first = next(iter(errors.values()))
@@ -116,11 +116,11 @@ def table7(ctx: RunContext) -> tuple[list[lb.Row], dict]:
                 rows.append(lb.Row(f"{int(g)} {label}", m, vals, paper[c][j] if paper else None))
     for a, b in (("Local", "Recent three"), ("Fixed first three", "Recent three")):
         for m in METRICS:
-            # values = per-material differences averaged over seeds: the row's bootstrap interval
-            # is the paired bootstrap over materials (10,000 replicates), as in App. C.4
+            # values = per-material differences averaged over seeds, so the row's interval is
+            # over materials, the unit App. C.4 resamples
             diffs = np.mean([mpm.per_material(e[e["condition"] == a], m).to_numpy()
                              - mpm.per_material(e[e["condition"] == b], m).to_numpy() for e in errors.values()], 0)
-            rows.append(lb.Row(f"{a} - {b}", m, list(diffs), PAPER_DIFFS.get((f"{a} - {b}", m))))
+            rows.append(lb.Row(f"{a} - {b}", m, list(diffs), PAPER_DIFFS.get((f"{a} - {b}", m)), unit="material"))
     meta = _meta(ctx, "Newton/MPM errors by held-out material group (paper Table 7)")
     return rows, meta | {"figure": ("fig_mpm_materials", "mpm_material_bars")}
 
