@@ -170,5 +170,7 @@ def test_panel_is_learnable_from_hidden_state_and_history(tmp_path):
                          progress=False)
     s = signal_check(store)
     assert s["groups"] == 60
+    # over panel seeds 0..9: V oracle 0.53..0.80, F oracle 0.49..0.69, V history 0.18..0.34,
+    # F history 0.26..0.55; the ridge fits go through BLAS, whose last bits vary by CPU, far below these margins
     assert s["V_r2_oracle"] > 0.3 and s["F_r2_oracle"] > 0.3
     assert s["V_r2_history"] > 0.05 and s["F_r2_history"] > 0.05
