@@ -29,6 +29,8 @@ class Comparison:
     table: str
     terms: tuple[tuple[float, Cell], ...]
     """sum(coef * cell) per seed; the claim is that it is positive."""
+    name: str = ""
+    """How the comparison reads where the signed sum does not say it plainly."""
 
     @classmethod
     def higher(cls, table: str, worse: Cell, better: Cell) -> Comparison:
@@ -37,6 +39,8 @@ class Comparison:
 
     def label(self) -> str:
         """e.g. "J1(Local) - J1(PileBelief)"."""
+        if self.name:
+            return self.name
         out = ""
         for k, (coef, (group, metric)) in enumerate(self.terms):
             sign = ("- " if coef < 0 else "+ ") if k else ("-" if coef < 0 else "")
@@ -62,7 +66,8 @@ def _gain_over(best: int, other: int, steps: Sequence[str]) -> Comparison:
     for k, sign in ((best, 1.0), (other, -1.0)):
         for c, cell in ((1.0, (steps[k - 1], "J")), (-1.0, (steps[k], "J"))):
             coef[cell] = coef.get(cell, 0.0) + sign * c
-    return Comparison("table6", tuple((c, cell) for cell, c in coef.items() if c != 0.0))
+    return Comparison("table6", tuple((c, cell) for cell, c in coef.items() if c != 0.0),
+                      name=f"gain({steps[best]}) - gain({steps[other]}), gain(step) = J(step before) - J(step)")
 
 
 ABLATION_STEPS = ("Height", "+ gradient", "+ action envelope", "+ sweep volume", "+ mass/flow prior", "+ completed history")
