@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pbbench.leaderboard import git_commit
 from pbbench.stats import t_interval, t_test_p
 
 Cell = tuple[str, str]  # (row group, metric) of a leaderboard table
@@ -190,7 +191,8 @@ def write(out_dir: Path, command: str) -> Path:
         lines.append(f"| {r['claim']} | {r['table']} | {r['comparison']} | {num(r['mean'])} | {ci} | {num(r['p'])} | "
                      f"{r['n']} | {r['verdict']} |")
     lines += ["", "## Provenance", "", "```json",
-              json.dumps({"command": command, "sources": sources}, indent=2, sort_keys=True, default=str), "```", ""]
+              json.dumps({"command": command, "commit": git_commit(), "sources": sources}, indent=2, sort_keys=True,
+                         default=str), "```", ""]
     path = out_dir / "claims.md"
     path.write_text("\n".join(lines))
     return path
