@@ -42,3 +42,22 @@ def test_git_commit_is_named_by_pbbench_commit_when_set(monkeypatch):
     assert head.split("+")[0] != "" and head != "unknown"  # this checkout has .git
     monkeypatch.setenv("PBBENCH_COMMIT", "0123abcd")
     assert lb.git_commit() == "0123abcd"
+
+
+def test_git_commit_ignores_the_runs_own_outputs(monkeypatch):
+    """A written leaderboard does not mark the next table of the same run dirty; a code change does."""
+    monkeypatch.delenv("PBBENCH_COMMIT", raising=False)
+    board = lb.LEADERBOARDS / "table1.md"
+    source = lb.REPO / "pbbench" / "stats.py"
+    before = lb.git_commit()
+    if before.endswith("+dirty"):
+        pytest.skip("the checkout has uncommitted code changes")
+    text, code = board.read_text(), source.read_text()
+    try:
+        board.write_text(text + "\n")
+        assert lb.git_commit() == before
+        source.write_text(code + "\n")
+        assert lb.git_commit() == before + "+dirty"
+    finally:
+        board.write_text(text)
+        source.write_text(code)
