@@ -13,13 +13,12 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import re
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
-from pbbench.leaderboard import git_commit
+from pbbench.leaderboard import git_commit, read_provenance
 from pbbench.stats import t_interval, t_test_p
 
 Cell = tuple[str, str]  # (row group, metric) of a leaderboard table
@@ -115,9 +114,7 @@ def read_board(csv_path: Path) -> Board:
     with open(csv_path, newline="") as f:
         for row in csv.DictReader(f):
             cells[(row["group"], row["metric"])] = np.array([float(v) for v in row["values"].split()], np.float64)
-    md = csv_path.with_suffix(".md")
-    m = re.search(r"```json\n(.*?)\n```", md.read_text(), re.S) if md.is_file() else None
-    return Board(cells, json.loads(m.group(1)) if m else {})
+    return Board(cells, read_provenance(csv_path.with_suffix(".md")))
 
 
 VERDICTS = {1: "holds", -1: "does not hold", 0: "undecided"}

@@ -10,6 +10,7 @@ import dataclasses
 import json
 import os
 import platform
+import re
 import subprocess
 from collections.abc import Sequence
 from pathlib import Path
@@ -109,6 +110,13 @@ def write(name: str, rows: Sequence[Row], provenance: dict, scale: str, out_dir:
     path = out / f"{name}.md"
     path.write_text("\n".join(lines))
     return path
+
+
+def read_provenance(md_path: Path) -> dict:
+    """The provenance block ``write`` put in ``<name>.md`` ({} when the file or block is absent)."""
+    md = Path(md_path)
+    m = re.search(r"```json\n(.*?)\n```", md.read_text(), re.S) if md.is_file() else None
+    return json.loads(m.group(1)) if m else {}
 
 
 PROVENANCE_KEYS = ("command", "commit", "datasets", "config", "seeds", "device", "wall_time_s", "scale")

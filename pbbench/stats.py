@@ -35,7 +35,7 @@ class Interval:
         return 1 if self.low > 0.0 else -1 if self.high < 0.0 else 0
 
 
-def _finite(values, what: str) -> np.ndarray:
+def _values(values, what: str) -> np.ndarray:
     v = np.asarray(values, dtype=np.float64).ravel()
     if v.size == 0:
         raise ValueError(f"{what}: no values")
@@ -46,7 +46,7 @@ def t_interval(values, unit: str = "seed", level: float = LEVEL) -> Interval:
     """Student-t interval of the mean of ``values`` (n,), one value per independent ``unit``.
 
     NaN values (a quantity a run did not produce) give a NaN mean and interval."""
-    v = _finite(values, "t_interval")
+    v = _values(values, "t_interval")
     n = v.size
     method = f"t over {n} {unit}{'s' if n != 1 else ''} (df {n - 1})"
     mean = float(v.mean())
@@ -59,7 +59,7 @@ def t_interval(values, unit: str = "seed", level: float = LEVEL) -> Interval:
 
 def t_test_p(values) -> float:
     """Two-sided p of the one-sample t test of mean(values) = 0; NaN when n < 2 or a value is NaN."""
-    v = _finite(values, "t_test_p")
+    v = _values(values, "t_test_p")
     if v.size < 2 or not np.isfinite(v).all():
         return float("nan")
     sem = float(v.std(ddof=1)) / np.sqrt(v.size)
@@ -70,7 +70,7 @@ def t_test_p(values) -> float:
 
 def paired_t_interval(a, b, unit: str = "seed", level: float = LEVEL) -> Interval:
     """t interval of mean(a - b) over paired units: a[i] and b[i] share seed i and targets."""
-    a, b = _finite(a, "paired_t_interval"), _finite(b, "paired_t_interval")
+    a, b = _values(a, "paired_t_interval"), _values(b, "paired_t_interval")
     if a.shape != b.shape:
         raise ValueError(f"paired_t_interval: {a.size} values against {b.size}; pairs need equal counts")
     return t_interval(a - b, unit=unit, level=level)
@@ -80,7 +80,7 @@ def bootstrap_ci(values, replicates: int = 10_000, level: float = LEVEL, seed: i
     """(mean, low, high): BCa bootstrap interval of the mean of ``values`` (n,) (scipy.stats.bootstrap).
 
     For resampling units that are many (groups, materials); with n < 2 the interval is NaN."""
-    v = _finite(values, "bootstrap_ci")
+    v = _values(values, "bootstrap_ci")
     if v.size < 2:
         return float(v[0]), float("nan"), float("nan")
     if np.ptp(v) <= 1e-12 * max(1.0, float(np.abs(v).max())):  # BCa is undefined without spread

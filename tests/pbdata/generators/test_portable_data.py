@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import re
 import subprocess
 import sys
 from pathlib import Path
@@ -94,12 +93,10 @@ def test_hashes_equal_on_the_narrowest_cpu_paths():
 
 
 def _leaderboard_datasets() -> dict[str, dict[str, str]]:
-    out = {}
-    for md in sorted(LEADERBOARDS.glob("*.md")):
-        m = re.search(r"```json\n(.*?)\n```", md.read_text(), re.S)
-        if m and json.loads(m.group(1)).get("scale") == "paper":
-            out[md.stem] = json.loads(m.group(1)).get("datasets", {})
-    return out
+    from pbbench.leaderboard import read_provenance
+
+    provs = {md.stem: read_provenance(md) for md in sorted(LEADERBOARDS.glob("*.md"))}
+    return {name: p.get("datasets", {}) for name, p in provs.items() if p.get("scale") == "paper"}
 
 
 def test_committed_leaderboards_were_made_on_the_data_this_code_generates():
