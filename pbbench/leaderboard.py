@@ -40,6 +40,8 @@ class Row:
     """The paper's value for this cell."""
     unit: str = "seed"
     """What one value is: "seed" (a training seed on the fixed evaluation set) or "material"."""
+    note: str = ""
+    """A sentence explaining the metric; the markdown prints each distinct note once, above the table."""
 
     def summary(self) -> dict:
         ci = t_interval(self.values, unit=self.unit)
@@ -99,7 +101,9 @@ def write(name: str, rows: Sequence[Row], provenance: dict, scale: str, out_dir:
         w.writeheader()
         w.writerows(table)
     methods = sorted({t["interval"] for t in table})
+    notes = [n for n in dict.fromkeys(r.note for r in rows) if n]
     lines = [f"# {name}", "", provenance.get("title", ""), "", INTERVAL_NOTE.format(methods="; ".join(methods)), "",
+             *(line for n in notes for line in (n, "")),
              "| row | metric | ours | 95% CI | paper | ours/paper | n |", "|---|---|---|---|---|---|---|"]
     for t in table:
         ci = "-" if np.isnan(t["ci95_low"]) else f"[{t['ci95_low']:.4g}, {t['ci95_high']:.4g}]"

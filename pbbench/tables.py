@@ -5,6 +5,7 @@ Entry points only wire parts together; the protocols live in ``pbbench.protocols
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -26,12 +27,16 @@ PAPER_TABLE1 = {  # J1, J1:5, regret (paper Table 1)
     "pilebelief": (0.4202, 0.8393, 0.0950),
 }
 MODELS = tuple(PAPER_TABLE1)
+WITHIN_GROUP_KEY = "within-group-v1"
+"""Tag in the table1/table2 cache keys: their payload gained ``onestep.WITHIN_GROUP_METRICS``."""
 
 
 def table1(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     """Matched-history comparison: J1 on the tiles panel, J1:5 on the rollout panel, regret on
-    the decision panel, models trained on the tiles training split (App. C.2)."""
-    values = {m: {"J1": [], "J1:5": [], "regret": [], "top1": [], "pairwise": []} for m in MODELS}
+    the decision panel, models trained on the tiles training split (App. C.2); on the tiles
+    targets also the within-group R^2 of V, F, dH and J_within (``onestep.within_group_scores``)."""
+    keys = ("J1", "J1:5", "regret", "top1", "pairwise", *onestep.WITHIN_GROUP_METRICS)
+    values = {m: {k: [] for k in keys} for m in MODELS}
     val = ctx.view("tiles", "val", window="recent")
     dec = {s: ctx.view("decision", s, window="recent") for s in ("train", "calibration", "val")}
     for seed in ctx.seeds:
@@ -40,14 +45,15 @@ def table1(ctx: RunContext) -> tuple[list[lb.Row], dict]:
             m = models[name]
 
             def compute(m=m, seed=seed):
-                one = onestep.evaluate(m, val, ctx.device)
+                one = onestep.evaluate(m, val, ctx.device, within_group=True)
                 roll = rollout.joint_rollout(m, ctx.store("rollout"), device=ctx.device)
                 dsc = decision.regret(m, dec["train"], dec["calibration"], dec["val"], seed, ctx.device,
                                       epochs=ctx.decision_epochs)
-                return {"J1": one["J"], "J1:5": roll["J_1:h"][-1], **dsc}
+                within = {k: one[k] for k in onestep.WITHIN_GROUP_METRICS}
+                return {"J1": one["J"], "J1:5": roll["J_1:h"][-1], **dsc, **within}
 
             r = ctx.cached("table1", [name, seed, ctx.store("tiles").content_hash, ctx.store("rollout").content_hash,
-                                      ctx.store("decision").content_hash, ctx.scale], compute)
+                                      ctx.store("decision").content_hash, ctx.scale, WITHIN_GROUP_KEY], compute)
             for k in values[name]:
                 values[name][k].append(r[k])
     rows = []
@@ -59,6 +65,7 @@ def table1(ctx: RunContext) -> tuple[list[lb.Row], dict]:
                  lb.Row(label, "regret", values[name]["regret"], paper[2]),
                  lb.Row(label, "top1", values[name]["top1"]),
                  lb.Row(label, "pairwise", values[name]["pairwise"])]
+        rows += [lb.Row(label, k, values[name][k], note=onestep.WITHIN_GROUP_NOTE) for k in onestep.WITHIN_GROUP_METRICS]
     datasets = {p: ctx.store(p).content_hash for p in ("tiles", "rollout", "decision")}
     return rows, {"datasets": datasets, "title": "Matched-history model comparison (paper Table 1)"}
 
@@ -77,8 +84,9 @@ TABLE2_METRICS = ("height_mm", "V_m3", "F_kn", "q_m3", "R_m3", "J")
 
 
 def table2(ctx: RunContext) -> tuple[list[lb.Row], dict]:
-    """Fixed-network memory interventions on PileBelief trained on the tiles panel; also the
-    mean number of historical tiles the sparse and dense reads touch."""
+    """Fixed-network memory interventions on PileBelief trained on the tiles panel, each arm with
+    the within-group R^2 of V, F, dH and J_within beside its MAEs and J; also the mean number of
+    historical tiles the sparse and dense reads touch."""
     from pbbench.protocols import interventions as iv
 
     arms = {
@@ -88,7 +96,8 @@ def table2(ctx: RunContext) -> tuple[list[lb.Row], dict]:
         "Misaligned action": ("sparse", iv.misaligned_action), "Wrong response": ("sparse", iv.wrong_response),
     }
     val = ctx.view("tiles", "val", window="recent")
-    values = {a: {m: [] for m in TABLE2_METRICS} for a in arms}
+    reported = (*TABLE2_METRICS, *onestep.WITHIN_GROUP_METRICS)
+    values = {a: {m: [] for m in reported} for a in arms}
     tiles = {"sparse": [], "dense": []}
     for seed in ctx.seeds:
         model = ctx.trained("tiles", "train", seed, window="recent")["pilebelief"]
@@ -97,18 +106,21 @@ def table2(ctx: RunContext) -> tuple[list[lb.Row], dict]:
             out = {}
             for arm, (mode, fn) in arms.items():
                 model.read_mode = mode
-                out[arm] = onestep.evaluate(model, val, ctx.device, intervene=fn)
+                out[arm] = onestep.evaluate(model, val, ctx.device, intervene=fn, within_group=True)
             model.read_mode = "sparse"
             out["tiles"] = onestep.tiles_touched(model, val, ctx.device)
             return out
 
-        r = ctx.cached("table2", [seed, ctx.store("tiles").content_hash, ctx.scale], compute)
+        r = ctx.cached("table2", [seed, ctx.store("tiles").content_hash, ctx.scale, WITHIN_GROUP_KEY], compute)
         for arm in arms:
-            for m in TABLE2_METRICS:
+            for m in reported:
                 values[arm][m].append(r[arm][m])
         for k in tiles:
             tiles[k].append(r["tiles"][k])
-    rows = [lb.Row(arm, m, values[arm][m], PAPER_TABLE2[arm][j]) for arm in arms for j, m in enumerate(TABLE2_METRICS)]
+    rows = []
+    for arm in arms:
+        rows += [lb.Row(arm, m, values[arm][m], PAPER_TABLE2[arm][j]) for j, m in enumerate(TABLE2_METRICS)]
+        rows += [lb.Row(arm, m, values[arm][m], note=onestep.WITHIN_GROUP_NOTE) for m in onestep.WITHIN_GROUP_METRICS]
     rows += [lb.Row("PileBelief", "tiles_read_sparse", tiles["sparse"], 12.0),
              lb.Row("Response + dense", "tiles_read_dense", tiles["dense"], 36.2)]
     return rows, {"datasets": {"tiles": ctx.store("tiles").content_hash},
@@ -351,7 +363,8 @@ TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {
 MINISLOPE_NAMES = tuple(TABLES)
 TABLES.update(MPM_TABLES)  # table4, table7, table8, table9 (Newton/MPM, issue 7)
 FIGURES = ("fig-ambiguity", "fig-terrain")
-NAMES = tuple(TABLES) + FIGURES + ("claims", "all")
+NAMES = tuple(TABLES) + FIGURES + ("signal", "claims", "all")
+SIGNAL_PANELS = ("ablation", "tiles", "decision", "revisit")
 PAPER_SEEDS = 5
 """Training seeds of a paper-scale run: the t interval over n seeds needs n - 1 >= 4 to be usable."""
 
@@ -365,6 +378,30 @@ def figure(name: str, ctx: RunContext, command: str) -> list[Path]:
     if name == "fig-ambiguity":
         return figures.ambiguity(ctx.store("ambiguity"), out / "fig1_ambiguity", command)
     return figures.terrain_transition(ctx.store("sequential"), out / "fig5b_terrain_transition", command)
+
+
+def signal(ctx: RunContext, command: str, commit: str) -> Path:
+    """The signal report of every matched panel at this scale (``pbdata.generators.minislope.signal``):
+    ``signal.md`` and ``signal.json`` with provenance, beside the leaderboards."""
+    from pbdata.generators.minislope import signal as sig
+
+    out = lb.output_dir(ctx.scale) if ctx.root == lb.RUNS else ctx.root / ctx.scale
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    reports = {p: sig.signal_report(ctx.store(p)) for p in SIGNAL_PANELS}
+    prov = lb.provenance(command, {p: ctx.store(p).content_hash for p in SIGNAL_PANELS}, {"scale": ctx.scale}, (),
+                         "cpu", time.time() - t0, ctx.scale, title="Signal in the MiniSlope matched panels", commit=commit)
+    parts = ["# Signal in the MiniSlope matched panels", "", sig.__doc__.split("\n\n", 1)[1].strip(), ""]
+    parts += [sig.format_report(r, f"{p} (data seed {ctx.data_seed})", gated=p != "revisit") for p, r in reports.items()]
+    parts += ["## Provenance", "", "```json", json.dumps(prov, indent=2), "```", ""]
+    md = out / "signal.md"
+    tmp = md.with_suffix(".md.tmp")
+    tmp.write_text("\n".join(parts))
+    (out / "signal.json").write_text(json.dumps({"reports": reports,
+                                                 "gates": {p: sig.gates(r) for p, r in reports.items() if p != "revisit"},
+                                                 "provenance": prov}, indent=1, default=float))
+    tmp.replace(md)
+    return md
 
 
 # Independent work of `run --jobs`: each group trains its own checkpoints (no two groups share a
@@ -414,7 +451,7 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
     gives the workers' wall times and the whole invocation's.
     """
     # `all` is the MiniSlope set (issue 5); the MPM tables need the GPU collection and run by name
-    names: Sequence[str] = MINISLOPE_NAMES + FIGURES + ("claims",) if name == "all" else (name,)
+    names: Sequence[str] = ("signal",) + MINISLOPE_NAMES + FIGURES + ("claims",) if name == "all" else (name,)
     n_seeds = seeds if seeds is not None else (PAPER_SEEDS if scale == "paper" else 1)
     kw = {"root": root} if root is not None else {}
     ctx = RunContext(scale=scale, seeds=tuple(range(n_seeds)), device=device, progress=progress, mpm_path=mpm_store,
@@ -424,6 +461,9 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
     workers = _parallel(names, ctx, jobs) if jobs > 1 else None
     paths = []
     for n in names:
+        if n == "signal":
+            paths.append(signal(ctx, command or f"pbbench run signal --scale {scale}", commit))
+            continue
         if n == "claims":  # from the leaderboards just written (or committed) at this scale
             out = lb.output_dir(scale) if root is None else Path(root) / scale
             paths.append(claims.write(out, command or f"pbbench run claims --scale {scale}"))

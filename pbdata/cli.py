@@ -23,7 +23,8 @@ def _parser() -> argparse.ArgumentParser:
     info.add_argument("store", help="path of a pbdata zarr store")
     info.add_argument("--json", action="store_true", help="print the summary as JSON")
     info.add_argument("--signal", action="store_true",
-                      help="also report the matched panel's within-group R^2 of V and F (hidden oracle vs history)")
+                      help="also report the matched panel's signal: within-group variance shares and held-out R^2 of "
+                           "V, F, q, R and terrain change from the hidden state, each hidden block and the history")
 
     val = sub.add_parser(
         "validate", help="check a store fully: exit 0 ok, 1 damaged (one line per problem), 3 partial",
@@ -140,9 +141,10 @@ def _print_summary(s: dict) -> None:
             print(f"  {k:<24} {n}")
     print(f"hidden fields   {', '.join(s['hidden_fields']) or '-'}")
     if "signal" in s:
-        print("within-group held-out R^2 (0 = a current-only model's best):")
-        for k, v in s["signal"].items():
-            print(f"  {k:<22} {v:.3f}")
+        from pbdata.generators.minislope.signal import format_report
+
+        print("signal (within matched groups; 0 = a current-only model's best):")
+        print(format_report(s["signal"]))
 
 
 def _records_line(s: dict) -> str:
@@ -160,9 +162,10 @@ def _run(args: argparse.Namespace) -> int:
         store = Store.open(args.store)
         summary = _summary(store)
         if args.signal:
-            from pbdata.generators.minislope.signal import signal_check
+            from pbdata.generators.minislope.signal import gates, signal_report
 
-            summary["signal"] = signal_check(store)
+            summary["signal"] = signal_report(store)
+            summary["signal"]["gates"] = gates(summary["signal"])
         print(json.dumps(summary, indent=2)) if args.json else _print_summary(summary)
         return 0
     if args.command == "validate":

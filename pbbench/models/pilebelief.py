@@ -52,7 +52,6 @@ from pbbench.models.base import (
 )
 from pbbench.models.local import LocalOutput, LocalPrior, conv_nhwc
 
-
 MEMORIES = ("spatial", "global")
 
 

@@ -47,7 +47,7 @@ def test_git_commit_is_named_by_pbbench_commit_when_set(monkeypatch):
 def test_git_commit_ignores_the_runs_own_outputs(monkeypatch):
     """A written leaderboard does not mark the next table of the same run dirty; a code change does."""
     monkeypatch.delenv("PBBENCH_COMMIT", raising=False)
-    board = lb.LEADERBOARDS / "table1.md"
+    board = lb.LEADERBOARDS / "signal.md"
     source = lb.REPO / "pbbench" / "stats.py"
     before = lb.git_commit()
     if before.endswith("+dirty"):

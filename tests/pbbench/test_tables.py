@@ -4,6 +4,7 @@ import csv
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from pbbench import leaderboard as lb
@@ -12,7 +13,8 @@ from pbbench import tables
 
 @pytest.fixture(scope="module")
 def tmp_root(tmp_path_factory):
-    return tmp_path_factory.mktemp("bench")
+    # one root per session, shared with test_within_group.py: table1's models train once
+    return tmp_path_factory.getbasetemp() / "bench"
 
 
 def test_table1_smoke_end_to_end(tmp_root):
@@ -128,9 +130,10 @@ def test_result_figures_write_leaderboard_and_images(tmp_root, name, stem, group
         assert float(rows[("Recursive vs replay", "max_abs_diff_delta_m")]["ours"]) == 0
         assert float(rows[("Recursive vs replay", "recursive_updates")]["ours"]) == 12
         assert float(rows[("Recursive vs replay", "replay_updates")]["ours"]) == 66
-    if name == "fig-rollout":  # step 1 is the local prior for every model (provenance switch)
-        j1 = {g: float(rows[(g, "J_1:1")]["ours"]) for g in ("Local", "PileBelief", "ConvGRU")}
-        assert len(set(j1.values())) == 1
+    if name == "fig-rollout":  # every model is scored at every horizon after the measured evidence
+        for g in ("Local", "PileBelief", "ConvGRU"):
+            js = [float(rows[(g, f"J_1:{h}")]["ours"]) for h in range(1, 6)]
+            assert all(np.isfinite(js)) and min(js) > 0
 
 
 def test_jobs_give_the_same_results_as_a_serial_run(tmp_path):

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from conftest import HIDDEN, make_episode
+
 from pbdata import generate
 
 

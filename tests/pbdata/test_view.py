@@ -234,7 +234,6 @@ def test_view_model_checkpoint_adds_predictions_through_the_cli(store_path, tmp_
     pytest.importorskip("torch")
     from pbbench.models import build_model
     from pbbench.train import save_checkpoint
-
     from pbdata.cli import main
 
     ckpt = save_checkpoint(tmp_path / "pb" / "model.pt", build_model("pilebelief"))

@@ -87,43 +87,75 @@ class MaterialConfig:
     """Range of the angle of repose of movable material [deg]; sets the critical slope."""
     cohesion_kpa: tuple[float, float] = (0.3, 3.0)
     """Range of the cohesion [kPa]; sets the failure height 4 c / (rho g) tan(45 + phi / 2) (Rankine)."""
-    cutting_kpa: tuple[float, float] = (40.0, 160.0)
-    """Range of the specific cutting resistance of undisturbed ground [kPa = kN/m2 of cut cross-section]."""
+    cutting_kpa: tuple[float, float] = (60.0, 480.0)
+    """Range of the world-mean specific cutting resistance of undisturbed ground [kPa = kN/m2 of cut
+    cross-section], drawn log-uniformly: loose sand (~60) to stiff clay and cemented gravel (~480)."""
+    material_field_std: float = 0.15
+    """Standard deviation of log cutting resistance and log cohesion about their world means [-]."""
+    material_corr_m: tuple[float, float] = (6.0, 14.0)
+    """Range of the correlation length of the cutting-resistance and cohesion fields [m]: what a scoop
+    meets predicts what the next scoop a few metres away meets."""
     density_kg_m3: tuple[float, float] = (1400.0, 1850.0)
     """Range of the bulk density [kg/m3] (the Newton/MPM reference densities, App. C)."""
+    swell: tuple[float, float] = (1.05, 1.45)
+    """Range of the swell factor, loose over bank volume of excavated undisturbed ground [-]
+    (earthmoving tables: clean sand ~1.1, common earth ~1.25, clay ~1.35, blasted rock > 1.5)."""
     support_depth_m: tuple[float, float] = (0.35, 0.65)
     """Range of the per-world mean depth of the hard support layer below the initial surface [m]; keep it within scoop depths."""
-    support_depth_std_m: float = 0.15
+    support_depth_std_m: float = 0.08
     """Standard deviation of the support depth about its world mean [m]."""
-    support_corr_m: tuple[float, float] = (2.0, 5.0)
+    support_corr_m: tuple[float, float] = (5.0, 12.0)
     """Range of the correlation length of the support-depth field [m]."""
     support_depth_min_m: float = 0.05
     """Smallest support depth below the initial surface [m]."""
-    loosened_mean: tuple[float, float] = (0.0, 0.3)
+    loosened_mean: tuple[float, float] = (0.0, 1.0)
     """Range of the world-mean loosened fraction of the initial ground [-] (1 = fully loosened)."""
-    loosened_corr_m: float = 2.0
+    loosened_corr_m: float = 6.0
     """Correlation length of the initial loosened field [m]."""
-    loose_cutting_drop: float = 0.5
-    """Fraction of the cutting resistance lost in fully loosened ground [-]."""
+    loosened_std: float = 0.15
+    """Standard deviation of the initial loosened field about its world mean (before clipping to [0, 1]) [-]."""
+    loose_cutting_drop: float = 0.7
+    """Fraction of the cutting resistance lost in fully loosened ground [-]; partly loosened ground
+    (fraction L) keeps (1 - drop) ** L of it."""
     loose_cohesion_drop: float = 0.7
     """Fraction of the failure height lost in fully loosened ground [-]."""
+    loose_repose_drop_deg: float = 8.0
+    """How much lower the repose angle of loosened ground (loosened >= 0.5) is [deg]: next to a fresh cut it
+    slumps on into the trench (uncompacted ground stands at its loose, not its dense, friction angle)."""
     loosen_threshold_m: float = 0.005
     """Height change by relaxation above which a cell counts as loosened [m]."""
+    pocket_fraction: tuple[float, float] = (0.0, 0.25)
+    """Range of the share of the world's ground that holds loose running pockets [-]."""
+    pocket_thickness_m: tuple[float, float] = (0.03, 0.12)
+    """Range of the per-world peak thickness of the pocket material above the firm ground [m]."""
+    pocket_corr_m: float = 1.5
+    """Correlation length of the field whose upper tail forms the pockets [m]; pockets link over metres."""
+    pocket_reach_m: float = 2.5
+    """Farthest distance from the cut over which a cut pocket runs into the trench [m]."""
 
     def __post_init__(self) -> None:
         _range("repose_deg", self.repose_deg, 5.0, 60.0)
         _range("cohesion_kpa", self.cohesion_kpa, 0.0, 100.0, lo_open=True)
         _range("cutting_kpa", self.cutting_kpa, 0.0, 5000.0, lo_open=True)
         _range("density_kg_m3", self.density_kg_m3, 100.0, 5000.0)
+        _range("swell", self.swell, 1.0, 3.0)
         _range("support_depth_m", self.support_depth_m, 0.0, 5.0, lo_open=True)
         _in("support_depth_std_m", self.support_depth_std_m, 0.0, 5.0, lo_open=False)
         _range("support_corr_m", self.support_corr_m, 0.0, 30.0, lo_open=True)
         _in("support_depth_min_m", self.support_depth_min_m, 0.0, 5.0, lo_open=False)
         _range("loosened_mean", self.loosened_mean, 0.0, 1.0)
         _in("loosened_corr_m", self.loosened_corr_m, 0.0, 30.0)
-        _in("loose_cutting_drop", self.loose_cutting_drop, 0.0, 1.0, lo_open=False, hi_open=True)
+        _in("loosened_std", self.loosened_std, 0.0, 5.0, lo_open=False)
+        _in("loose_cutting_drop", self.loose_cutting_drop, 0.0, 0.9, lo_open=False)
         _in("loose_cohesion_drop", self.loose_cohesion_drop, 0.0, 1.0, lo_open=False, hi_open=True)
         _in("loosen_threshold_m", self.loosen_threshold_m, 0.0, 1.0)
+        _in("loose_repose_drop_deg", self.loose_repose_drop_deg, 0.0, 30.0, lo_open=False)
+        _in("material_field_std", self.material_field_std, 0.0, 3.0, lo_open=False)
+        _range("material_corr_m", self.material_corr_m, 0.0, 30.0, lo_open=True)
+        _range("pocket_fraction", self.pocket_fraction, 0.0, 0.9)
+        _range("pocket_thickness_m", self.pocket_thickness_m, 0.0, 2.0)
+        _in("pocket_corr_m", self.pocket_corr_m, 0.0, 30.0)
+        _in("pocket_reach_m", self.pocket_reach_m, 0.0, 30.0, lo_open=False)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,7 +164,7 @@ class BucketConfig:
 
     width_m: float = 1.35
     """Cutting width of the bucket [m]."""
-    struck_capacity_m3: float = 1.9
+    struck_capacity_m3: float = 1.6
     """Struck (level-full) capacity at zero curl [m3]."""
     curl_capacity_gain: float = 0.35
     """Fractional capacity gained at full curl (60 deg) [-]."""
@@ -144,8 +176,15 @@ class BucketConfig:
     """Fraction of the travel over which the lip curls out at full curl [-]."""
     speed_force_gain_s_per_m: float = 0.3
     """Cutting-force increase per unit speed: speed factor = 1 + gain * speed [s/m]."""
-    breakout_force_kn: float = 160.0
-    """Machine force limit; above it the lip lifts until cutting plus load force equals it [kN]."""
+    breakout_force_kn: float = 70.0
+    """Machine force limit; above it the lip lifts until cutting plus load force equals it [kN]. 70 kN
+    is the bucket breakout force of a 12-15 t excavator; with this bucket the limit binds in about
+    half the scoops, so how deep the lip gets is decided by the (hidden) ground, as in hard digging."""
+    force_overshoot_frac: float = 0.3
+    """Share of the demanded force above the limit that the peak still carries before the relief valve
+    lifts the lip [-]: the recorded peak is limit + frac x (demand - limit), so F keeps measuring stiffness."""
+    heap_cohesion_gain: float = 0.5
+    """Heaped-capacity gain per metre of failure height (capped at 1 m) [1/m]: cohesive material heaps higher."""
     capture_frac: float = 0.6
     """Fraction of failed material landing in the swept footprint that falls into the bucket [-]."""
     failure_load_factor: float = 2.0
@@ -166,6 +205,8 @@ class BucketConfig:
         _in("curl_lift_frac", self.curl_lift_frac, 0.0, 1.0, lo_open=False)
         _in("speed_force_gain_s_per_m", self.speed_force_gain_s_per_m, 0.0, 10.0, lo_open=False)
         _in("breakout_force_kn", self.breakout_force_kn, 0.0, 1e5)
+        _in("force_overshoot_frac", self.force_overshoot_frac, 0.0, 1.0, lo_open=False, hi_open=True)
+        _in("heap_cohesion_gain", self.heap_cohesion_gain, 0.0, 10.0, lo_open=False)
         _in("capture_frac", self.capture_frac, 0.0, 1.0, lo_open=False)
         _in("failure_load_factor", self.failure_load_factor, 0.0, 10.0, lo_open=False)
         _in("spill_length_m", self.spill_length_m, 0.0, 5.0)

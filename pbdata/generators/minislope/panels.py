@@ -11,23 +11,35 @@ Panels (target counts at ``--scale paper``; smoke is tiny, large is 10x paper):
 - ``ablation``: 1280 train / 320 val targets in matched groups of 4 (App. C.3).
 - ``tiles``: 640 train / 320 val targets; the validation units come from 8 geometry-position
   clusters (pile kind x approach quadrant) that no training unit uses.
-- ``rollout``: 64 fresh 5-scoop episodes of successive nearby scoops (no earlier history).
+- ``rollout``: 64 episodes of successive nearby scoops on a fresh world: ``ROLLOUT_MEASURED``
+  measured evidence scoops, then the 5 rollout steps (the store's config records
+  ``rollout_measured``; the protocol writes the evidence into each belief first).
 - ``decision``: 240 train / 80 calibration / 80 val states in matched groups of 4, each with
   7 feasible candidates from a fixed generator with fixed offsets, every candidate simulated
   from the same pre-action world (``candidate_action``, ``candidate_outcome``; App. E). The
   executed action is candidate 0 and its outcome is the record's outcome.
-- ``revisit``: a region disturbed by a first scoop and revisited with the same action after
-  ``gap`` scoops elsewhere (>= 8 m away). Training gaps are drawn from 1..20; validation units
-  are pairs sharing the world, the disturbance and the target action at gaps 1 and 20.
+- ``revisit``: a first scoop digs a trench that is backfilled with its own spoil before the next
+  scan (the surface looks nearly untouched; the ground below is loose fill and its pockets have
+  run: a hidden change only memory knows of), then ``gap`` scoops elsewhere (>= 8 m away), then
+  the same place is dug again 0.1 m deeper. Training gaps are drawn from 1..20; validation units
+  are pairs sharing the world, the disturbance and the target action at gaps 1 and 20. Each
+  target also stores ``delta_without_change_m`` (hidden): its terrain change had the disturbance
+  left no hidden trace, which bounds what memory can buy.
 - ``ambiguity``: the paper's Fig. 1: two worlds with identical current crop and action whose
   bucket volumes differ by >= 0.3 m3, whose deformations differ and whose best candidates differ.
 
-Matched groups (SPEC §5): variants of one base geometry that differ in their hidden material,
-support and loosened fields and in their own three earlier scoops near the target; then every
-world cell under the target crop takes variant 0's heights, so the current crop (and its
-validity, sensed once) is identical to the bit across the group while outcomes differ. Only the
-target record carries the group id (``matched_group``); history records carry -1. The named
-split of each record is in the ``split`` field.
+Matched groups (SPEC §5): variants of one base geometry that differ in everything hidden
+(material fields, support, loosened ground, pockets). Every world of one geometry starts from the
+same heights (``make_world`` settles with the neutral material), so the base world's surface is
+the group's reference. Three history actions are drawn once per group on the base world, 3.5-7.5 m
+from the target's entry with sweeps that keep 2 m off every cell the target crop reads, and every
+variant executes them on its own ground: the history probes the ground around the target, and the
+outcomes differ only by what is hidden. Then each variant gets the reference heights on the cells
+the target crop reads, with the seams settled, so the current crop, its validity and the action
+are identical to the bit while the outcomes differ, and the current crop agrees with each
+variant's own latest history surface to within millimetres (what history changed there, by
+relaxation or a pocket run-out, is all that is reset). Only the target record carries the group id
+(``matched_group``); history records carry -1. The named split of each record is in ``split``.
 """
 
 from __future__ import annotations
@@ -85,9 +97,21 @@ TILE_CLUSTERS = tuple((k, q) for k in TILE_KINDS for q in range(4))  # (pile kin
 VAL_CLUSTERS = tuple((k, q) for k, q in TILE_CLUSTERS if (TILE_KINDS.index(k) + q) % 2 == 1)  # 8, checkerboard
 TRAIN_CLUSTERS = tuple(c for c in TILE_CLUSTERS if c not in VAL_CLUSTERS)
 
-HIDDEN_SCALARS = ("repose_deg", "cohesion_kpa", "cutting_kpa", "density_kg_m3", "failure_height_m",
-                  "bucket_volume_true_m3", "peak_force_true_kn")
-HIDDEN_CROPS = ("support_depth_m", "loosened")
+HIDDEN_SCALARS = ("repose_deg", "cohesion_kpa", "cutting_kpa", "density_kg_m3", "swell", "failure_height_m",
+                  "pocket_runout_m3", "bucket_volume_true_m3", "peak_force_true_kn")
+HIDDEN_CROPS = ("support_depth_m", "loosened", "cutting_kpa_map", "cohesion_kpa_map", "pocket_m")
+# hidden blocks of the signal report: which hidden fields belong to which physical mechanism
+HIDDEN_BLOCKS = {
+    "material": ("repose_deg", "cohesion_kpa", "cutting_kpa", "density_kg_m3", "swell", "failure_height_m", "cutting_kpa_map",
+                 "cohesion_kpa_map"),
+    "support": ("support_depth_m",),
+    "loosened": ("loosened",),
+    "connectivity": ("pocket_runout_m3", "pocket_m"),
+}
+HISTORY_RADIUS_M = (3.5, 7.5)  # history entries lie this far from the target's entry
+HISTORY_CLEARANCE_CELLS = 8  # history sweeps keep this many cells off every cell the target crop reads
+HISTORY_DRAWS = 150  # draws per history action before the one with the fewest cells too near is taken
+ROLLOUT_MEASURED = 3  # measured scoops before each rollout starts: the belief carries their evidence
 
 
 def sizes(panel: str, scale: str) -> dict[str, int]:
@@ -102,14 +126,17 @@ def sizes(panel: str, scale: str) -> dict[str, int]:
     return {k: v * factor for k, v in PAPER_SIZES[panel].items()}
 
 
-def hidden_fields(candidates: bool) -> dict[str, tuple[str, tuple[int, ...]]]:
-    """Hidden-group declaration for a store of these panels."""
+def hidden_fields(candidates: bool, counterfactual: bool = False) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """Hidden-group declaration for a store of these panels (``counterfactual``: the revisit panel's
+    ``delta_without_change_m``, the target's terrain change had the earlier disturbance left no hidden trace)."""
     from pbdata.schema import CANDIDATE_COUNT, CROP_SHAPE
 
     out = {n: ("float64", ()) for n in HIDDEN_SCALARS}
     out |= {n: ("float32", CROP_SHAPE) for n in HIDDEN_CROPS}
     if candidates:
         out["candidate_outcome_true"] = ("float64", (CANDIDATE_COUNT, 4))
+    if counterfactual:
+        out["delta_without_change_m"] = ("float32", CROP_SHAPE)
     return out
 
 
@@ -138,11 +165,12 @@ def plan(panel: str, scale: str = "smoke", seed: int = 0, cfg=None, split_sizes:
 
     return Plan(
         generator=f"minislope/{panel}",
-        config={"panel": panel, "scale": scale, "seed": seed, "sizes": split_sizes, "minislope": cfg.to_dict()},
+        config={"panel": panel, "scale": scale, "seed": seed, "sizes": split_sizes, "minislope": cfg.to_dict()}
+        | ({"rollout_measured": ROLLOUT_MEASURED} if panel == "rollout" else {}),
         unit_count=len(units),
         record_count=_record_count(panel, units),
         make_unit=make_unit,
-        hidden_fields=hidden_fields(panel in ("decision", "ambiguity")),
+        hidden_fields=hidden_fields(panel in ("decision", "ambiguity"), counterfactual=panel == "revisit"),
         optional_fields=("split",) + (("candidate_action", "candidate_outcome") if panel in ("decision", "ambiguity") else ()),
         batch_units=8 if panel in ("ablation", "tiles", "decision") else 16,
     )
@@ -152,7 +180,7 @@ def _record_count(panel: str, units: list[tuple[str, int]]) -> int | None:
     """Records the units will write (the unit builders below fix them), or None when they vary."""
     matched = GROUP_SIZE * (HISTORY_SCOOPS + 1)  # variants x (history + target)
     per_unit = {"sequential": SEQUENTIAL_SCOOPS, "ablation": matched, "tiles": matched, "decision": matched,
-                "rollout": ROLLOUT_SCOOPS, "ambiguity": 2 * (HISTORY_SCOOPS + 1)}
+                "rollout": ROLLOUT_MEASURED + ROLLOUT_SCOOPS, "ambiguity": 2 * (HISTORY_SCOOPS + 1)}
     if panel == "revisit":  # val: first + gap elsewhere + target at gaps 1 and 20; train gaps are drawn
         if any(split != "val" for split, _ in units):
             return None
@@ -220,9 +248,14 @@ class _Builder:
             "cohesion_kpa": m.cohesion_kpa,
             "cutting_kpa": m.cutting_kpa,
             "density_kg_m3": m.density_kg_m3,
+            "swell": m.swell,
             "failure_height_m": m.failure_height_m,
+            "pocket_runout_m3": self.physics.pocket_runout_m3(w, action, self.cfg),
             "support_depth_m": w.support_depth_m[rows, cols].astype(np.float32),
             "loosened": w.loosened[rows, cols].astype(np.float32),
+            "cutting_kpa_map": w.cutting_kpa[rows, cols].astype(np.float32),
+            "cohesion_kpa_map": w.cohesion_kpa[rows, cols].astype(np.float32),
+            "pocket_m": w.pocket_m[rows, cols].astype(np.float32),
         }
 
     def _scoop(self, w, action, rng, window=None, pre=None) -> _Scoop:
@@ -265,6 +298,8 @@ class _Builder:
                 "split": split,
             }
             hidden = dict(s.hidden)
+            if self.panel == "revisit":  # only the target has a counterfactual
+                hidden.setdefault("delta_without_change_m", np.full(s.pre_h.shape, np.nan, np.float32))
             if candidates is not None:
                 # only the decision state carries real candidates; history scoops repeat their own action
                 acts, outs, outs_true = candidates if t == len(scoops) else _self_candidates(s)
@@ -298,6 +333,45 @@ class _Builder:
             outs_true.append(res.outcome_true)
         return np.array(acts, np.float32), np.array(outs, np.float32), np.array(outs_true)
 
+    def _history_actions(self, base, rng, target) -> list:
+        """``HISTORY_SCOOPS`` actions drawn on the untouched base world ``HISTORY_RADIUS_M`` from the target's
+        entry whose sweeps keep ``HISTORY_CLEARANCE_CELLS`` off every cell the target crop reads: the
+        history probes the ground around the target (material, support and pockets extend over metres)
+        without cutting what the current view shows. The first of HISTORY_DRAWS draws that clears, else the draw
+        with the fewest such cells."""
+        from scipy import ndimage
+
+        keep_off = ndimage.binary_dilation(self._footprint_mask(base, target), iterations=HISTORY_CLEARANCE_CELLS)
+        out = []
+        for _ in range(HISTORY_SCOOPS):
+            best, best_hits = None, None
+            for _ in range(HISTORY_DRAWS):
+                a = self.physics.sample_action(base, self.cfg, rng, near_xy_m=(target.entry_x_m, target.entry_y_m),
+                                               near_radius_m=HISTORY_RADIUS_M[1], avoid=keep_off)
+                if math.hypot(a.entry_x_m - target.entry_x_m, a.entry_y_m - target.entry_y_m) < HISTORY_RADIUS_M[0]:
+                    continue
+                rows, cols, _, _ = self.physics._sweep(base, a, self.cfg)
+                on = rows >= 0
+                hits = int(keep_off[rows[on], cols[on]].sum())
+                if best_hits is None or hits < best_hits:
+                    best, best_hits = a, hits
+                if hits == 0:
+                    break
+            if best is None:  # every draw was too close: take one anyway (a tiny pile)
+                best = self.physics.sample_action(base, self.cfg, rng)
+            out.append(best)
+        return out
+
+    def _restore_reference(self, w, mask: np.ndarray, reference_m: np.ndarray) -> None:
+        """Give ``w`` the group's reference heights on the cells the target crop reads and settle the seams
+        around them; the reference is set once more after settling, so the view is identical to the bit."""
+        w.overwrite_heights(mask, reference_m)
+        rows, cols = np.nonzero(mask)
+        n, g = w.cell_count, 3
+        w.settle_region(self.cfg, (max(0, rows.min() - g), min(n, rows.max() + 1 + g), max(0, cols.min() - g),
+                                   min(n, cols.max() + 1 + g)))
+        w.overwrite_heights(mask, reference_m)
+
     def _matched_group(self, u: int, split: str, per_unit: int, geometry=None, near_xy=None,
                        variants: int = GROUP_SIZE, candidates: bool = False, scenario: str | None = None,
                        overrides: list[dict] | None = None):
@@ -305,17 +379,19 @@ class _Builder:
         rng = self._rng(u)
         base = self.world.make_world(self.cfg, rng, geometry=geometry)
         target = self.physics.sample_action(base, self.cfg, rng, near_xy_m=near_xy, near_radius_m=3.0)
-        target_xy = (target.entry_x_m, target.entry_y_m)
+        history_actions = self._history_actions(base, rng, target)
+        mask = self._footprint_mask(base, target)
+        # every world of one geometry starts from the same heights (make_world settles with the neutral
+        # material), so the base world's surface is the group's reference under the target crop
+        reference = base.height_m
         worlds, histories = [], []
         for j in range(variants):
             rj = self._rng(u, j + 1)
             kw = (overrides or [{}] * variants)[j]
             wj = self.world.make_world(self.cfg, rj, geometry=base.geometry, **kw)
-            histories.append(self._near_scoops(wj, rj, HISTORY_SCOOPS, near_xy=target_xy, radius_m=2.5))
+            histories.append([self._scoop(wj, a, rj) for a in history_actions])
+            self._restore_reference(wj, mask, reference)
             worlds.append(wj)
-        mask = self._footprint_mask(worlds[0], target)
-        for wj in worlds[1:]:
-            wj.overwrite_heights(mask, worlds[0].height_m)
         window = self._window(target, rng)
         view = self._observe(worlds[0], target, window)
         episodes = []
@@ -363,7 +439,7 @@ class _Builder:
         rng = self._rng(u)
         w = self.world.make_world(self.cfg, rng)
         scoops, near = [], None
-        for _ in range(ROLLOUT_SCOOPS):
+        for _ in range(ROLLOUT_MEASURED + ROLLOUT_SCOOPS):
             action = self.physics.sample_action(w, self.cfg, rng, near_xy_m=near, near_radius_m=1.5)
             scoops.append(self._scoop(w, action, rng))
             near = (action.entry_x_m, action.entry_y_m)
@@ -381,13 +457,18 @@ class _Builder:
     def _revisit_attempt(self, u, split, per_unit, attempt):
         rng = self._rng(u, 1000 + attempt) if attempt else self._rng(u)
         w = self.world.make_world(self.cfg, rng)
+        undisturbed = w.copy()
         first = self._scoop(w, self.physics.sample_action(w, self.cfg, rng), rng)
         a1 = first.action
+        # the trench is backfilled with its own spoil before the next scan: the surface looks nearly
+        # untouched, the ground below is loose fill and its pockets have run (hidden, remembered only)
+        self.physics.backfill(w, undisturbed.height_m, first.result.ledger.bucket_m3, self.cfg)
         gaps = REVISIT_GAPS if split == "val" else (int(rng.integers(1, 21)),)
         # intervening scoops far from the disturbed region (opposite side of the pile)
         g = w.geometry
         far = (2 * g.center_x_m - a1.entry_x_m, 2 * g.center_y_m - a1.entry_y_m)
         after_first = w.copy()
+        trace = (after_first.loosened != undisturbed.loosened) | (after_first.pocket_m != undisturbed.pocket_m)
         elsewhere_rng = self._rng(u, 1)
         elsewhere = []
         for _ in range(max(gaps)):
@@ -400,7 +481,15 @@ class _Builder:
             wj = after_first.copy()
             rj = self._rng(u, 2 + j)
             scoops = [first] + [self._scoop(wj, a, rj) for a in elsewhere[:gap]]
-            scoops.append(self._scoop(wj, target, self._rng(u, 50)))
+            # counterfactual: the same world with the disturbance's hidden trace undone (loosening, pockets)
+            wc = wj.copy()
+            wc.loosened[trace] = undisturbed.loosened[trace]
+            wc.pocket_m[trace] = undisturbed.pocket_m[trace]
+            window = self._window(target, self._rng(u, 51))
+            clean = self._scoop(wc, target, self._rng(u, 50), window=window)
+            last = self._scoop(wj, target, self._rng(u, 50), window=window)
+            last.hidden["delta_without_change_m"] = (clean.post_h - clean.pre_h).astype(np.float32)
+            scoops.append(last)
             episodes.append(self._episode(u * per_unit + j, self._scene_seed(u), f"revisit:gap{gap}", split,
                                           scoops, w.material.density_kg_m3, self._scene_seed(u)))
         return episodes

@@ -164,13 +164,14 @@ def _relax_stage_once(cfg: MiniSlopeConfig, episodes: Episodes, seed: int) -> tu
         w = w0.copy()
         for a in actions:
             cut = P._cut(w, a, cfg)
+            pocket = P._pocket(w, cut, cfg)
             fail = P._fail(w, cut, cfg)
-            spilled = P._spill(w, cut, fail)
+            spilled = P._spill(w, cut, pocket, fail)
             t = time.perf_counter()
-            rel = P._relax(w, cut, fail, cfg)
+            rel = P._relax(w, cut, pocket, fail, cfg)
             seconds += time.perf_counter() - t
             updates += rel.stats.cell_updates
-            P._measure(w, cut, fail, spilled, rel, cfg, rng)
+            P._measure(w, cut, pocket, fail, spilled, rel, cfg, rng)
     return updates, seconds
 
 

@@ -79,6 +79,8 @@ DEPTH_MAX_M = 1.2  # paper App. A.1 action normalizer
 SPEED_MAX_MPS = 2.5  # paper App. A.1 action normalizer
 
 _REGION_MARGIN = 3  # cells around the relaxation box quantized into the kernel's block layout
+_SLUMP_BAND_CELLS = 3  # loosened ground this near the footprint (0.75 m: the trench walls) slumps on
+_SLUMP_SWEEPS = 24  # the walls slump for this many sweeps (the scoop's own time; later scoops' relaxation goes on)
 
 FOOTPRINT = 1  # label bit: cell swept by the bucket
 LIP = 2  # label bit: footprint cell of the spill zone at the end of the sweep
@@ -156,7 +158,8 @@ class ScoopLedger:
     spilled_m3: float
     """Over-capacity material returned to the world [m3]."""
     bucket_m3: float
-    """Volume removed from the world into the bucket = cut + captured - spilled (= noise-free V) [m3]."""
+    """Bank volume removed from the world into the bucket = cut + captured - spilled [m3]; the noise-free V is
+    this in loose measure (bank x swell, loosened ground already swollen)."""
     left_world_m3: float
     """Volume that flowed out across the 30 m world boundary during relaxation [m3]."""
     failure_m3: float
@@ -169,6 +172,10 @@ class ScoopLedger:
     """Bucket capacity for this curl and material [m3]."""
     max_lift_m: float
     """Largest lip lift imposed by the breakout force limit [m]."""
+    pocket_m3: float = 0.0
+    """Loose-pocket material that ran into the trench (part of ``failure_m3``) [m3]."""
+    engaged_m: float = 0.0
+    """Along-track length over which the lip cut material [m]: shorter where the force limit lifts it out."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -766,8 +773,9 @@ def _lip_path(h, rows, cols, du, travel, depth, pen_m, l_curl):
 
 
 @njit(cache=True)
-def _cross_section(h, s, loos, rows, cols, k, z, drop):
-    """Cut depth summed over the lateral samples of station k for lip elevation z: (plain, resistance-weighted)."""
+def _cross_section(h, s, kres, rows, cols, k, z):
+    """Cut depth summed over the lateral samples of station k for lip elevation z: (plain [m],
+    weighted by each sample's cutting resistance ``kres`` (n_st, n_lat) [m kPa])."""
     a = 0.0
     aw = 0.0
     for m in range(rows.shape[1]):
@@ -778,26 +786,30 @@ def _cross_section(h, s, loos, rows, cols, k, z, drop):
         d = h[r, c] - max(z, s[r, c])
         if d > 0.0:
             a += d
-            aw += d * (1.0 - drop * loos[r, c])
+            aw += d * kres[k, m]
     return a, aw
 
 
 @njit(cache=True)
-def _station_forces(h, s, loos, rows, cols, zb, du, dv, k_cut, loose_cut_drop, sf, breakout_kn, rho_g_kn, capacity):
+def _station_forces(h, s, kres, rows, cols, zb, du, dv, sf, breakout_kn, overshoot, rho_g_kn, capacity):
     """Force at each station (cutting + load weight); lifts zb in place where it would exceed breakout.
 
     The cut cross-section is taken on the pre-scoop surface; the load is the swept volume so
-    far, capped at the capacity. Returns (force_kn (n_st,), last cutting force kN, max lift m)."""
+    far, capped at the capacity. Where the demand exceeds the limit the lip lifts until cutting
+    plus load equals it, and the recorded force is limit + ``overshoot`` x (demand - limit).
+    Returns (force_kn (n_st,), last cutting force kN, max lift m, engaged length m)."""
     n_st, n_lat = rows.shape
     load = 0.0
     force = np.zeros(n_st)
     max_lift = 0.0
     f_cut = 0.0
+    engaged = 0
     for k in range(n_st):
-        a, aw = _cross_section(h, s, loos, rows, cols, k, zb[k], loose_cut_drop)
+        a, aw = _cross_section(h, s, kres, rows, cols, k, zb[k])
         w_kn = rho_g_kn * min(load, capacity)
-        f_cut = k_cut * aw * dv * sf
-        if f_cut + w_kn > breakout_kn:
+        f_cut = aw * dv * sf
+        demand = f_cut + w_kn
+        if demand > breakout_kn:
             allow = breakout_kn - w_kn
             lo = 0.0
             hi = 0.0
@@ -806,28 +818,35 @@ def _station_forces(h, s, loos, rows, cols, zb, du, dv, k_cut, loose_cut_drop, s
                     hi = max(hi, h[rows[k, m], cols[k, m]] - zb[k])
             for _ in range(20):  # bisection on the lift
                 mid = 0.5 * (lo + hi)
-                _, aw2 = _cross_section(h, s, loos, rows, cols, k, zb[k] + mid, loose_cut_drop)
-                if k_cut * aw2 * dv * sf > allow:
+                _, aw2 = _cross_section(h, s, kres, rows, cols, k, zb[k] + mid)
+                if aw2 * dv * sf > allow:
                     lo = mid
                 else:
                     hi = mid
             zb[k] += hi
             max_lift = max(max_lift, hi)
-            a, aw = _cross_section(h, s, loos, rows, cols, k, zb[k], loose_cut_drop)
-            f_cut = k_cut * aw * dv * sf
-        force[k] = f_cut + w_kn
+            a, aw = _cross_section(h, s, kres, rows, cols, k, zb[k])
+            f_cut = aw * dv * sf
+            force[k] = breakout_kn + overshoot * (demand - breakout_kn)
+        else:
+            force[k] = demand
+        if a > 0.0:
+            engaged += 1
         load += a * dv * du
-    return force, f_cut, max_lift
+    return force, f_cut, max_lift, engaged * du
 
 
 @njit(cache=True)
-def _remove(h, s, loos, labels, rows, cols, zb, du, travel, spill_len):
+def _remove(h, s, loos, labels, rows, cols, zb, du, travel, spill_len, swell):
     """Lower every swept cell to the lowest lip elevation that passed it (not below support).
 
     Labels footprint (bit 1) and lip-zone (bit 2) cells and marks them loosened. Returns
-    (removed height sum m, footprint box fr0, fr1, fc0, fc1, lowest footprint height m)."""
+    (removed height sum m, the same in loose measure m, footprint box fr0, fr1, fc0, fc1, lowest
+    footprint height m): undisturbed ground swells by ``swell`` as it breaks up, loosened ground
+    has already swollen by its loosened fraction of that."""
     n = h.shape[0]
     removed = 0.0
+    removed_loose = 0.0
     fr0, fr1, fc0, fc1 = n, -1, n, -1
     for k in range(rows.shape[0]):
         lip = k * du >= travel - spill_len
@@ -839,6 +858,7 @@ def _remove(h, s, loos, labels, rows, cols, zb, du, travel, spill_len):
             t = max(zb[k], s[r, c])
             if h[r, c] > t:
                 removed += h[r, c] - t
+                removed_loose += (h[r, c] - t) * (1.0 + (swell - 1.0) * (1.0 - loos[r, c]))
                 h[r, c] = t
             labels[r, c] |= FOOTPRINT
             if lip:
@@ -850,7 +870,7 @@ def _remove(h, s, loos, labels, rows, cols, zb, du, travel, spill_len):
         for c in range(fc0, fc1):
             if labels[r, c] & FOOTPRINT:
                 hmin = min(hmin, h[r, c])
-    return removed, fr0, fr1, fc0, fc1, hmin
+    return removed, removed_loose, fr0, fr1, fc0, fc1, hmin
 
 
 @njit(cache=True)
@@ -876,7 +896,7 @@ def _label_crop(labels, ex, ey, ch, sh, cell, u0, u1, v0, v1):
 
 
 @njit(cache=True)
-def _fail_kernel(h, s, loos, labels, r0, r1, c0, c1, h_fail, loose_coh_drop, tan_beta, tan_phi, cell, path_cells,
+def _fail_kernel(h, s, loos, labels, r0, r1, c0, c1, hf_map, loose_coh_drop, tan_beta, tan_phi, cell, path_cells,
                  capture_frac, need_touch, hmin_ref, fr0, fr1, fc0, fc1):
     """Localized failure in the region [r0, r1) x [c0, c1) (Jacobi: all cells judged on the same surface).
 
@@ -899,7 +919,7 @@ def _fail_kernel(h, s, loos, labels, r0, r1, c0, c1, h_fail, loose_coh_drop, tan
             hc = h[r, c]
             if hc <= s[r, c]:
                 continue
-            hf = h_fail * (1.0 - loose_coh_drop * loos[r, c])
+            hf = hf_map[r, c] * (1.0 - loose_coh_drop * loos[r, c])
             relief = hc - hmin_ref
             if relief <= hf:
                 continue
@@ -996,6 +1016,94 @@ def _spill_kernel(h, loos, labels, fr0, fr1, fc0, fc1, spill_m):
 
 
 @njit(cache=True)
+def _pocket_kernel(h, s, loos, pocket, pid, labels, rows, cols, reach_cells, capture_frac, dry):
+    """Run-out of the loose pockets the sweep cuts into (``dry``: only measure it).
+
+    Every pocket (8-connected label) with material under a swept sample runs: each of its cells
+    within ``reach_cells`` (Chebyshev) of a swept sample loses its pocket material (not below the
+    support), which flows into the trench, spread evenly over the swept cells; ``capture_frac`` of
+    it falls into the bucket. Returns (moved m, captured m, net flux into the footprint m, net flux
+    into the crop m, box of changed cells); volumes as height sums."""
+    n = h.shape[0]
+    r0, r1, c0, c1 = n, -1, n, -1
+    ids = np.zeros(0, np.int32)
+    for k in range(rows.shape[0]):
+        for m in range(rows.shape[1]):
+            r = rows[k, m]
+            if r < 0:
+                continue
+            c = cols[k, m]
+            r0, r1, c0, c1 = min(r0, r), max(r1, r + 1), min(c0, c), max(c1, c + 1)
+            if pocket[r, c] > 0.0 and pid[r, c] > 0:
+                found = False
+                for i in range(ids.size):
+                    if ids[i] == pid[r, c]:
+                        found = True
+                if not found:
+                    ids = np.append(ids, pid[r, c])
+    if ids.size == 0 or r1 <= r0:
+        return 0.0, 0.0, 0.0, 0.0, 0, 0, 0, 0
+    fr0, fr1, fc0, fc1 = r0, r1, c0, c1
+    # the swept samples' cells, dilated by the reach: which cells are near enough to run
+    near = np.zeros((fr1 - fr0 + 2 * reach_cells, fc1 - fc0 + 2 * reach_cells), np.bool_)
+    for k in range(rows.shape[0]):
+        for m in range(rows.shape[1]):
+            r = rows[k, m]
+            if r >= 0:
+                c = cols[k, m]
+                near[r - fr0:r - fr0 + 2 * reach_cells + 1, c - fc0:c - fc0 + 2 * reach_cells + 1] = True
+    moved = out_fp = out_crop = 0.0
+    br0, br1, bc0, bc1 = n, -1, n, -1
+    for i in range(near.shape[0]):
+        r = fr0 - reach_cells + i
+        if r < 0 or r >= n:
+            continue
+        for j in range(near.shape[1]):
+            c = fc0 - reach_cells + j
+            if c < 0 or c >= n or not near[i, j] or pocket[r, c] <= 0.0:
+                continue
+            hit = False
+            for t in range(ids.size):
+                if pid[r, c] == ids[t]:
+                    hit = True
+            if not hit:
+                continue
+            a = min(pocket[r, c], h[r, c] - s[r, c])
+            if a <= 0.0:
+                continue
+            moved += a
+            if (labels[r, c] & 1) == 0:
+                out_fp += a
+            if (labels[r, c] & 4) == 0:
+                out_crop += a
+            if not dry:
+                h[r, c] -= a
+                pocket[r, c] = 0.0
+                loos[r, c] = 1.0
+                br0, br1, bc0, bc1 = min(br0, r), max(br1, r + 1), min(bc0, c), max(bc1, c + 1)
+    captured = capture_frac * moved
+    cnt = 0
+    cnt_crop = 0
+    for r in range(fr0, fr1):
+        for c in range(fc0, fc1):
+            if labels[r, c] & 1:
+                cnt += 1
+                if labels[r, c] & 4:
+                    cnt_crop += 1
+    # net flux into the crop: what lands on swept cells inside it minus what left crop cells
+    q_crop = moved * cnt_crop / max(cnt, 1) - (moved - out_crop)
+    if dry or moved == 0.0:
+        return moved, captured, out_fp, q_crop, 0, 0, 0, 0
+    dz = (moved - captured) / cnt
+    for r in range(fr0, fr1):
+        for c in range(fc0, fc1):
+            if labels[r, c] & 1:
+                h[r, c] += dz
+                loos[r, c] = 1.0
+    return moved, captured, out_fp, q_crop, min(br0, fr0), max(br1, fr1), min(bc0, fc0), max(bc1, fc1)
+
+
+@njit(cache=True)
 def _region_sums(h, labels, r0, r1, c0, c1):
     """(sum of h over footprint cells, sum over crop cells) inside the box."""
     a = 0.0
@@ -1035,6 +1143,19 @@ class _Cut:
     box: tuple[int, int, int, int]  # footprint bounding box
     hmin_m: float
     label_box: tuple[int, int, int, int]  # bounding box of all labelled cells
+    rows: np.ndarray  # (n_st, n_lat) world row of each sweep sample, -1 off the world
+    cols: np.ndarray  # (n_st, n_lat) world column of each sweep sample
+    engaged_m: float  # along-track length over which the lip cut material
+    cut_loose_m3: float  # the cut volume in the bucket's loose measure (bank volume x swell)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Pocket:
+    moved_m3: float
+    captured_m3: float
+    q_fp_m3: float
+    q_crop_m3: float
+    box: tuple[int, int, int, int]  # changed cells
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1053,12 +1174,64 @@ class _Relax:
     q_crop_m3: float
 
 
-def bucket_capacity_m3(curl_deg: float, repose_deg: float, cfg: MiniSlopeConfig) -> float:
-    """Capacity = struck x (1 + curl gain x curl / 60) + heaped volume x tan(repose) [m3]."""
+def bucket_capacity_m3(curl_deg: float, repose_deg: float, cfg: MiniSlopeConfig, failure_height_m: float = 0.0) -> float:
+    """Capacity = struck x (1 + curl gain x curl / 60) + heaped volume x tan(repose) x (1 + cohesion
+    gain x min(failure height, 1 m)) [m3]: a steeper, more cohesive heap stands higher above the strike plane."""
     b = cfg.bucket
-    return b.struck_capacity_m3 * (1.0 + b.curl_capacity_gain * curl_deg / CURL_MAX_DEG) + (
-        b.heap_capacity_m3 * math.tan(math.radians(repose_deg))
+    heap = b.heap_capacity_m3 * math.tan(math.radians(repose_deg))
+    return b.struck_capacity_m3 * (1.0 + b.curl_capacity_gain * curl_deg / CURL_MAX_DEG) + heap * (
+        1.0 + b.heap_cohesion_gain * min(failure_height_m, 1.0)
     )
+
+
+def _sweep(world: World, action: Action, cfg: MiniSlopeConfig):
+    """(rows, cols (n_st, n_lat), du, dv) of the sweep samples of ``action``."""
+    b = cfg.bucket
+    ch, sh = math.cos(action.heading_rad), math.sin(action.heading_rad)
+    n_st = max(2, math.ceil(action.travel_m / b.station_step_m) + 1)
+    du = action.travel_m / (n_st - 1)
+    n_lat = max(1, math.ceil(b.width_m / b.lateral_step_m))
+    dv = b.width_m / n_lat
+    rows, cols = _sweep_cells(world.height_m.shape[0], action.entry_x_m, action.entry_y_m, ch, sh, n_st, du, n_lat, dv,
+                              b.width_m, world.cell_size_m)
+    return rows, cols, du, dv
+
+
+def _sample_resistance(world: World, rows: np.ndarray, cols: np.ndarray, cfg: MiniSlopeConfig) -> np.ndarray:
+    """(n_st, n_lat) cutting resistance under each sweep sample [kPa] (0 off the world): the cell's
+    resistance times (1 - loose_cutting_drop) ** loosened, log-linear between firm and fully loose
+    ground, so a given change of loosening scales the resistance by the same factor everywhere."""
+    return _resistance_kernel(world.cutting_kpa, world.loosened, rows, cols, math.log1p(-cfg.material.loose_cutting_drop))
+
+
+@njit(cache=True)
+def _resistance_kernel(kmap, loos, rows, cols, log_keep):
+    """``_sample_resistance``: exp(L log_keep) by its Taylor series (|L log_keep| <= 2.3 for drops up to
+    0.9; 24 terms leave < 1e-16 relative), multiplies and adds only, so every CPU gives the same bits."""
+    out = np.zeros(rows.shape)
+    for k in range(rows.shape[0]):
+        for m in range(rows.shape[1]):
+            r = rows[k, m]
+            if r < 0:
+                continue
+            x = loos[r, cols[k, m]] * log_keep
+            term = 1.0
+            total = 1.0
+            for j in range(1, 25):
+                term = term * x / j
+                total += term
+            out[k, m] = kmap[r, cols[k, m]] * total
+    return out
+
+
+def _entry_failure_height_m(world: World, rows: np.ndarray, cols: np.ndarray) -> float:
+    """Mean failure height of the undisturbed ground under the sweep samples [m] (0 if none on the world)."""
+    on = rows >= 0
+    if not on.any():
+        return 0.0
+    gamma_kn_m3 = world.material.density_kg_m3 * GRAVITY_MPS2 / 1000.0
+    c = float(world.cohesion_kpa[rows[on], cols[on]].mean())
+    return 4.0 * c / gamma_kn_m3 * math.tan(math.radians(world.material.failure_angle_deg))
 
 
 def _cut(world: World, action: Action, cfg: MiniSlopeConfig) -> _Cut:
@@ -1066,27 +1239,54 @@ def _cut(world: World, action: Action, cfg: MiniSlopeConfig) -> _Cut:
     m, b, sn = world.material, cfg.bucket, cfg.sensing
     h, cell, n = world.height_m, world.cell_size_m, world.height_m.shape[0]
     ch, sh = math.cos(action.heading_rad), math.sin(action.heading_rad)
-    n_st = max(2, math.ceil(action.travel_m / b.station_step_m) + 1)
-    du = action.travel_m / (n_st - 1)
-    n_lat = max(1, math.ceil(b.width_m / b.lateral_step_m))
-    dv = b.width_m / n_lat
-    capacity = bucket_capacity_m3(action.curl_deg, m.repose_deg, cfg)
+    rows, cols, du, dv = _sweep(world, action, cfg)
+    capacity = bucket_capacity_m3(action.curl_deg, m.repose_deg, cfg, _entry_failure_height_m(world, rows, cols))
     rho_g_kn = m.density_kg_m3 * GRAVITY_MPS2 / 1000.0
     labels = np.zeros((n, n), np.uint8)
     crop_box = _label_crop(labels, action.entry_x_m, action.entry_y_m, ch, sh, cell, sn.u0_m, sn.u0_m + sn.length_m,
                            sn.v0_m, sn.v0_m + sn.width_m)
-    rows, cols = _sweep_cells(n, action.entry_x_m, action.entry_y_m, ch, sh, n_st, du, n_lat, dv, b.width_m, cell)
     l_curl = b.curl_lift_frac * action.travel_m * action.curl_deg / CURL_MAX_DEG
     zb, ok = _lip_path(h, rows, cols, du, action.travel_m, action.depth_m, b.penetration_m, l_curl)
     if not ok:
-        return _Cut(labels, 0.0, np.zeros(1), 0.0, 0.0, capacity, (0, 0, 0, 0), math.inf, crop_box)
+        return _Cut(labels, 0.0, np.zeros(1), 0.0, 0.0, capacity, (0, 0, 0, 0), math.inf, crop_box, rows, cols, 0.0, 0.0)
     sf = 1.0 + b.speed_force_gain_s_per_m * action.speed_mps
-    force, f_last, lift = _station_forces(h, world.support_m, world.loosened, rows, cols, zb, du, dv, m.cutting_kpa,
-                                          cfg.material.loose_cutting_drop, sf, b.breakout_force_kn, rho_g_kn, capacity)
-    removed, fr0, fr1, fc0, fc1, hmin = _remove(h, world.support_m, world.loosened, labels, rows, cols, zb, du,
-                                                action.travel_m, b.spill_length_m)
+    force, f_last, lift, engaged = _station_forces(
+        h, world.support_m, _sample_resistance(world, rows, cols, cfg), rows, cols, zb, du, dv, sf,
+        b.breakout_force_kn, b.force_overshoot_frac, rho_g_kn, capacity)
+    removed, loose, fr0, fr1, fc0, fc1, hmin = _remove(h, world.support_m, world.loosened, labels, rows, cols, zb, du,
+                                                       action.travel_m, b.spill_length_m, m.swell)
     label_box = (min(fr0, crop_box[0]), max(fr1, crop_box[1]), min(fc0, crop_box[2]), max(fc1, crop_box[3]))
-    return _Cut(labels, removed * cell * cell, force, f_last, lift, capacity, (fr0, fr1, fc0, fc1), hmin, label_box)
+    return _Cut(labels, removed * cell * cell, force, f_last, lift, capacity, (fr0, fr1, fc0, fc1), hmin, label_box,
+                rows, cols, engaged, loose * cell * cell)
+
+
+def _pocket(world: World, cut: _Cut, cfg: MiniSlopeConfig, dry: bool = False) -> _Pocket:
+    """Run-out of the hidden loose pockets the sweep opened (``_pocket_kernel``)."""
+    if cut.box[1] <= cut.box[0] or not world.pocket_m.any():
+        return _Pocket(0.0, 0.0, 0.0, 0.0, (0, 0, 0, 0))
+    reach = int(math.floor(cfg.material.pocket_reach_m / world.cell_size_m))
+    # the pocket runs once the lip has passed: its material lands on the trench floor, not in the bucket
+    out = _pocket_kernel(world.height_m, world.support_m, world.loosened, world.pocket_m, world.pocket_id, cut.labels,
+                         cut.rows, cut.cols, reach, 0.0, dry)
+    moved, captured, q_fp, q_crop, br0, br1, bc0, bc1 = out
+    a = world.cell_size_m**2
+    return _Pocket(moved * a, captured * a, q_fp * a, q_crop * a, (br0, br1, bc0, bc1))
+
+
+def pocket_runout_m3(world: World, action: Action, cfg: MiniSlopeConfig) -> float:
+    """Pocket volume that would run into the trench if ``action`` were executed now [m3] (hidden
+    connectivity oracle; the world is not changed). Counts every pocket under the sweep's cells."""
+    n = world.height_m.shape[0]
+    rows, cols, _, _ = _sweep(world, action, cfg)
+    labels = np.zeros((n, n), np.uint8)
+    on = rows >= 0
+    labels[rows[on], cols[on]] = FOOTPRINT
+    if not on.any() or not world.pocket_m.any():
+        return 0.0
+    reach = int(math.floor(cfg.material.pocket_reach_m / world.cell_size_m))
+    out = _pocket_kernel(world.height_m, world.support_m, world.loosened, world.pocket_m, world.pocket_id, labels,
+                         rows, cols, reach, 0.0, True)
+    return float(out[0]) * world.cell_size_m**2
 
 
 def _fail(world: World, cut: _Cut, cfg: MiniSlopeConfig) -> _Fail:
@@ -1098,7 +1298,7 @@ def _fail(world: World, cut: _Cut, cfg: MiniSlopeConfig) -> _Fail:
     out = _fail_kernel(
         world.height_m, world.support_m, world.loosened, cut.labels,
         max(0, fr0 - mg), min(n, fr1 + mg), max(0, fc0 - mg), min(n, fc1 + mg),
-        mat.failure_height_m, cfg.material.loose_cohesion_drop, math.tan(math.radians(mat.failure_angle_deg)),
+        world.failure_height_m, cfg.material.loose_cohesion_drop, math.tan(math.radians(mat.failure_angle_deg)),
         math.tan(math.radians(mat.repose_deg)), cell, cfg.failure.path_cells, cfg.bucket.capture_frac, True, cut.hmin_m, fr0, fr1, fc0, fc1,
     )  # fmt: skip
     moved, captured, q_fp, q_crop, br0, br1, bc0, bc1 = out
@@ -1106,25 +1306,40 @@ def _fail(world: World, cut: _Cut, cfg: MiniSlopeConfig) -> _Fail:
     return _Fail(moved * a, captured * a, q_fp * a, q_crop * a, (br0, br1, bc0, bc1))
 
 
-def _spill(world: World, cut: _Cut, fail: _Fail) -> float:
-    """Return load above capacity to the lip cells; returns the spilled volume [m3]."""
-    excess = cut.cut_m3 + fail.captured_m3 - cut.capacity_m3
-    if excess <= 0.0:
+def _load_m3(world: World, cut: _Cut, pocket: _Pocket, fail: _Fail) -> tuple[float, float]:
+    """(bank, loose) volume that entered the bucket before spilling [m3]; failed blocks break up and swell."""
+    captured = pocket.captured_m3 + fail.captured_m3
+    return cut.cut_m3 + captured, cut.cut_loose_m3 + captured * world.material.swell
+
+
+def _spill(world: World, cut: _Cut, pocket: _Pocket, fail: _Fail) -> float:
+    """Return loose load above capacity to the lip cells; returns the spilled bank volume [m3] (the
+    height map carries bank volume, so the spill lands at the load's mean bank / loose ratio)."""
+    bank, loose = _load_m3(world, cut, pocket, fail)
+    excess = loose - cut.capacity_m3
+    if excess <= 0.0 or loose <= 0.0:
         return 0.0
+    excess_bank = excess * bank / loose
     fr0, fr1, fc0, fc1 = cut.box
     cell = world.cell_size_m
-    if not _spill_kernel(world.height_m, world.loosened, cut.labels, fr0, fr1, fc0, fc1, excess / (cell * cell)):
+    if not _spill_kernel(world.height_m, world.loosened, cut.labels, fr0, fr1, fc0, fc1, excess_bank / (cell * cell)):
         return 0.0
-    return excess
+    return excess_bank
 
 
-def _relax(world: World, cut: _Cut, fail: _Fail, cfg: MiniSlopeConfig) -> _Relax:
-    """Critical-slope relaxation starting from the cells the cut, failure and spill changed."""
+def _relax(world: World, cut: _Cut, pocket: _Pocket, fail: _Fail, cfg: MiniSlopeConfig) -> _Relax:
+    """Critical-slope relaxation starting from the cells the cut, pocket run-out, failure and spill changed."""
     n = world.height_m.shape[0]
     fr0, fr1, fc0, fc1 = cut.box
     if fr1 <= fr0:
         return _Relax(RelaxStats(0, 0, True, 0.0, (0, 0, 0, 0)), 0.0, 0.0)
     br0, br1, bc0, bc1 = fail.box
+    if pocket.box[1] > pocket.box[0]:
+        pr0, pr1, pc0, pc1 = pocket.box
+        if br1 > br0:
+            br0, br1, bc0, bc1 = min(br0, pr0), max(br1, pr1), min(bc0, pc0), max(bc1, pc1)
+        else:
+            br0, br1, bc0, bc1 = pr0, pr1, pc0, pc1
     r0, r1 = max(0, min(fr0, br0) - 1), min(n, max(fr1, br1) + 1)
     c0, c1 = max(0, min(fc0, bc0) - 1), min(n, max(fc1, bc1) + 1)
     mg = cfg.failure.margin_cells
@@ -1139,36 +1354,66 @@ def _relax(world: World, cut: _Cut, fail: _Fail, cfg: MiniSlopeConfig) -> _Relax
     out = _relax_kernel(h, world.support_m, crit, _half_gain(rc.flux_gain), tol, r0, r1, c0, c1, rc.max_sweeps,
                         world.floor_m, _REGION_MARGIN)
     _mark_loosened(h, before, lr0, lc0, world.loosened, cfg.material.loosen_threshold_m)
-    fp1, crop1 = _region_sums(h, cut.labels, *cut.label_box)
     sweeps, updates, converged, left, ur0, ur1, uc0, uc1 = out
+    drop = cfg.material.loose_repose_drop_deg
+    if drop > 0.0:
+        # the loose walls of the cut slump on to their lower repose angle; firm ground and everything
+        # outside the band hold (their support is their surface for this pass)
+        g = _SLUMP_BAND_CELLS
+        b0, b1, d0, d1 = max(0, fr0 - g), min(n, fr1 + g), max(0, fc0 - g), min(n, fc1 + g)
+        movable = np.ascontiguousarray(h.copy())
+        band = (slice(b0, b1), slice(d0, d1))
+        movable[band] = np.where(world.loosened[band] >= 0.5, world.support_m[band], h[band])
+        crit2, _ = _relax_quanta(max(world.material.repose_deg - drop, 1.0), world.cell_size_m, rc.tol_m)
+        out2 = _relax_kernel(h, movable, crit2, _half_gain(rc.flux_gain), tol, b0, b1, d0, d1, _SLUMP_SWEEPS,
+                             world.floor_m, _REGION_MARGIN)
+        sweeps, updates = sweeps + out2[0], updates + out2[1]  # a slump cut short by its sweep budget is not a failure
+        left += out2[3]
+        if out2[5] > out2[4]:
+            # a slumped cell can leave a firm neighbour standing steeper than the repose angle: relax
+            # everything once more from what the slump changed, so the world invariant holds
+            # (the box grows by one cell: an edge from a changed cell to its unchanged neighbour must be seen)
+            out3 = _relax_kernel(h, world.support_m, crit, _half_gain(rc.flux_gain), tol, max(0, out2[4] - 1),
+                                 min(n, out2[5] + 1), max(0, out2[6] - 1), min(n, out2[7] + 1), rc.max_sweeps,
+                                 world.floor_m, _REGION_MARGIN)
+            sweeps, updates, converged, left = sweeps + out3[0], updates + out3[1], converged and out3[2], left + out3[3]
+            for o in (out2, out3):
+                if o[5] > o[4]:
+                    ur0, ur1, uc0, uc1 = min(ur0, o[4]), max(ur1, o[5]), min(uc0, o[6]), max(uc1, o[7])
+    fp1, crop1 = _region_sums(h, cut.labels, *cut.label_box)
     a = world.cell_size_m**2
     stats = RelaxStats(sweeps, updates, converged, left * QUANTUM_M * a, (ur0, ur1, uc0, uc1))
     return _Relax(stats, (fp1 - fp0) * a, (crop1 - crop0) * a)
 
 
 def _measure(
-    world: World, cut: _Cut, fail: _Fail, spilled_m3: float, rel: _Relax, cfg: MiniSlopeConfig,
+    world: World, cut: _Cut, pocket: _Pocket, fail: _Fail, spilled_m3: float, rel: _Relax, cfg: MiniSlopeConfig,
     rng: np.random.Generator,
 ) -> ScoopResult:
     """Outcomes [V, F, q, R] from the stage results, with measurement noise on V and F."""
     m, b, ms = world.material, cfg.bucket, cfg.measure
-    v_true = cut.cut_m3 + fail.captured_m3 - spilled_m3
+    captured = fail.captured_m3 + pocket.captured_m3
+    bank, loose = _load_m3(world, cut, pocket, fail)
+    bucket_bank = bank - spilled_m3
+    # V is the payload in the bucket's loose measure, as a bucket-volume estimate measures it
+    v_true = loose * bucket_bank / bank if bank > 0.0 else 0.0
     rho_g_kn = m.density_kg_m3 * GRAVITY_MPS2 / 1000.0
-    f_end = cut.final_cut_force_kn + rho_g_kn * (min(v_true, cut.capacity_m3) + b.failure_load_factor * fail.captured_m3)
+    f_end = cut.final_cut_force_kn + rho_g_kn * (min(bucket_bank, cut.capacity_m3) + b.failure_load_factor * captured)
     f_true = max(float(cut.station_force_kn.max(initial=0.0)), f_end)
-    q_fp = fail.q_fp_m3 + rel.q_fp_m3
-    q_crop = fail.q_crop_m3 + rel.q_crop_m3
+    q_fp = pocket.q_fp_m3 + fail.q_fp_m3 + rel.q_fp_m3
+    q_crop = pocket.q_crop_m3 + fail.q_crop_m3 + rel.q_crop_m3
     z = np.clip(rng.standard_normal(2), -ms.noise_clip_sigma, ms.noise_clip_sigma)
     v_meas = max(0.0, v_true * (1.0 + ms.volume_noise_rel * z[0]))
     f_meas = max(0.0, f_true * (1.0 + ms.force_noise_rel * z[1]))
     ledger = ScoopLedger(
-        cut_m3=cut.cut_m3, captured_m3=fail.captured_m3, spilled_m3=spilled_m3, bucket_m3=v_true,
-        left_world_m3=rel.stats.left_world_m3, failure_m3=fail.moved_m3, q_footprint_m3=q_fp, q_crop_m3=q_crop,
-        capacity_m3=cut.capacity_m3, max_lift_m=cut.max_lift_m,
+        cut_m3=cut.cut_m3, captured_m3=captured, spilled_m3=spilled_m3, bucket_m3=bucket_bank,
+        left_world_m3=rel.stats.left_world_m3, failure_m3=fail.moved_m3 + pocket.moved_m3, q_footprint_m3=q_fp,
+        q_crop_m3=q_crop, capacity_m3=cut.capacity_m3, max_lift_m=cut.max_lift_m, pocket_m3=pocket.moved_m3,
+        engaged_m=cut.engaged_m,
     )  # fmt: skip
     return ScoopResult(
         bucket_volume_m3=v_meas, peak_force_kn=f_meas, boundary_flow_m3=q_fp if ms.q_region == "footprint" else q_crop,
-        failure_volume_m3=fail.moved_m3, bucket_volume_true_m3=v_true, peak_force_true_kn=f_true, ledger=ledger,
+        failure_volume_m3=fail.moved_m3 + pocket.moved_m3, bucket_volume_true_m3=v_true, peak_force_true_kn=f_true, ledger=ledger,
         footprint=(cut.labels & FOOTPRINT).view(np.bool_), relax=rel.stats,
     )  # fmt: skip
 
@@ -1176,10 +1421,11 @@ def _measure(
 def scoop(world: World, action: Action, cfg: MiniSlopeConfig, rng: np.random.Generator) -> ScoopResult:
     """Simulate one scoop on ``world`` in place and return its outcomes (module docstring)."""
     cut = _cut(world, action, cfg)
+    pocket = _pocket(world, cut, cfg)
     fail = _fail(world, cut, cfg)
-    spilled = _spill(world, cut, fail)
-    rel = _relax(world, cut, fail, cfg)
-    return _measure(world, cut, fail, spilled, rel, cfg, rng)
+    spilled = _spill(world, cut, pocket, fail)
+    rel = _relax(world, cut, pocket, fail, cfg)
+    return _measure(world, cut, pocket, fail, spilled, rel, cfg, rng)
 
 
 def settle(world: World, cfg: MiniSlopeConfig, passes: int = 3) -> RelaxStats:
@@ -1193,7 +1439,7 @@ def settle(world: World, cfg: MiniSlopeConfig, passes: int = 3) -> RelaxStats:
     for _ in range(passes):
         hmin = float(world.height_m.min())
         out = _fail_kernel(world.height_m, world.support_m, world.loosened, labels, 0, n, 0, n,
-                           mat.failure_height_m, cfg.material.loose_cohesion_drop, tan_beta,
+                           world.failure_height_m, cfg.material.loose_cohesion_drop, tan_beta,
                            math.tan(math.radians(mat.repose_deg)), cell,
                            cfg.failure.path_cells, 0.0, False, hmin, 0, n, 0, n)
         stats = relax(world.height_m, world.support_m, mat.repose_deg, cell, None, cfg.relax.flux_gain,
@@ -1202,6 +1448,31 @@ def settle(world: World, cfg: MiniSlopeConfig, passes: int = 3) -> RelaxStats:
         if out[0] == 0.0:
             break
     return RelaxStats(sweeps, updates, stats.converged, left, stats.changed_box)
+
+
+def backfill(world: World, grade_m: np.ndarray, volume_m3: float, cfg: MiniSlopeConfig) -> RelaxStats:
+    """Backfill the cells below ``grade_m`` (N, N) (the surface before the dig) with ``volume_m3`` of loose
+    spoil, each cell in proportion to its deficit (to grade when the volume suffices); the filled cells
+    become loosened and lose their pockets; then relax from their box. The surface looks nearly as
+    before the dig, the ground below is now loose fill (hidden). Adds exactly ``volume_m3``."""
+    if grade_m.shape != world.height_m.shape:
+        raise ValueError(f"grade_m must have shape {world.height_m.shape}, got {grade_m.shape}")
+    deficit = np.maximum(grade_m - world.height_m, 0.0)
+    total = float(deficit.sum()) * world.cell_size_m**2
+    if total <= 0.0 or volume_m3 <= 0.0:
+        raise ValueError("backfill needs cells below grade and a positive volume")
+    cells = deficit > 0.0
+    fill = deficit * min(1.0, volume_m3 / total)
+    surplus = volume_m3 - float(fill.sum()) * world.cell_size_m**2
+    if surplus > 0.0:
+        fill[cells] += surplus / (cells.sum() * world.cell_size_m**2)
+    world.height_m += fill
+    world.loosened[cells] = 1.0
+    world.pocket_m[cells] = 0.0
+    rows, cols = np.nonzero(cells)
+    n = world.height_m.shape[0]
+    box = (max(0, rows.min() - 1), min(n, rows.max() + 2), max(0, cols.min() - 1), min(n, cols.max() + 2))
+    return world.settle_region(cfg, box)
 
 
 _CENTRES: dict[tuple[int, float], np.ndarray] = {}
@@ -1219,14 +1490,14 @@ def _cell_centres(n: int, cell: float) -> np.ndarray:
 
 def sample_action(world: World, cfg: MiniSlopeConfig, rng: np.random.Generator, min_material_m: float = 0.25,
                   near_xy_m: tuple[float, float] | None = None, near_radius_m: float = 3.0,
-                  on_pile_m: float = 0.15) -> Action:
+                  on_pile_m: float = 0.15, avoid: np.ndarray | None = None) -> Action:
     """A random feasible action with the typical ranges (travel 1.5-3.5 m, depth 0.2-0.8 m,
     speed 0.5-2.5 m/s, curl 0-60 deg).
 
     The entry is a cell with more than ``min_material_m`` above the support, at least 4 m from
     the world edge, within ``near_radius_m`` of ``near_xy_m`` if given, and preferably on the
-    pile (``on_pile_m`` above the floor); the heading points up the slope measured over
-    +-1 m, +-0.5 rad."""
+    pile (``on_pile_m`` above the floor), and not where ``avoid`` (N, N) bool is True; the
+    heading points up the slope measured over +-1 m, +-0.5 rad."""
     cell = world.cell_size_m
     h = world.height_m
     n = h.shape[0]
@@ -1237,6 +1508,8 @@ def sample_action(world: World, cfg: MiniSlopeConfig, rng: np.random.Generator, 
     if near_xy_m is not None:
         yy, xx = _cell_centres(n, cell)
         ok &= (xx - near_xy_m[0]) ** 2 + (yy - near_xy_m[1]) ** 2 <= near_radius_m**2
+    if avoid is not None:
+        ok &= ~avoid
     on_pile = ok & (h > world.floor_m + on_pile_m)
     idx = np.flatnonzero(on_pile if on_pile.any() else ok)
     if idx.size == 0:

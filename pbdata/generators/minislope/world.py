@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import statistics
 
 import numpy as np
 
@@ -45,6 +46,8 @@ class Material:
     """Specific cutting resistance of undisturbed ground [kPa = kN per m2 of cut cross-section]."""
     density_kg_m3: float
     """Bulk density [kg/m3]: load weight."""
+    swell: float = 1.0
+    """Swell factor [-]: loose volume in the bucket per bank volume cut from undisturbed ground."""
 
     @property
     def failure_angle_deg(self) -> float:
@@ -115,14 +118,34 @@ class World:
     """Elevation of the open boundary outside the world [m]."""
     geometry: Geometry | None = None
     """The visible geometry this world was made from (None if built by hand)."""
+    cutting_kpa: np.ndarray | None = None
+    """(N, N) hidden specific cutting resistance of undisturbed ground [kPa]; None: ``material.cutting_kpa`` everywhere."""
+    cohesion_kpa: np.ndarray | None = None
+    """(N, N) hidden cohesion [kPa]; None: ``material.cohesion_kpa`` everywhere."""
+    pocket_m: np.ndarray | None = None
+    """(N, N) hidden thickness of loose running-pocket material [m] (0 outside pockets); None: no pockets."""
+    pocket_id: np.ndarray | None = None
+    """(N, N) int32 connected-pocket label (0 outside pockets); cutting one cell of a pocket mobilises all of it
+    within reach. None: computed from ``pocket_m``."""
 
     def __post_init__(self) -> None:
-        for name in ("height_m", "support_m", "loosened"):
+        n = self.height_m.shape
+        if self.cutting_kpa is None:
+            self.cutting_kpa = np.full(n, float(self.material.cutting_kpa))
+        if self.cohesion_kpa is None:
+            self.cohesion_kpa = np.full(n, float(self.material.cohesion_kpa))
+        if self.pocket_m is None:
+            self.pocket_m = np.zeros(n)
+        for name in ("height_m", "support_m", "loosened", "cutting_kpa", "cohesion_kpa", "pocket_m"):
             a = getattr(self, name)
             if not (isinstance(a, np.ndarray) and a.dtype == np.float64 and a.ndim == 2 and a.flags.c_contiguous):
                 raise ValueError(f"{name} must be a C-contiguous 2-D float64 array")
             if a.shape != self.height_m.shape or a.shape[0] != a.shape[1]:
                 raise ValueError(f"{name} must have the square shape {self.height_m.shape}, got {a.shape}")
+        if self.pocket_id is None:
+            self.pocket_id = label_pockets(self.pocket_m)
+        if self.pocket_id.shape != n or self.pocket_id.dtype != np.int32:
+            raise ValueError(f"pocket_id must be an int32 array of shape {n}")
 
     @property
     def cell_count(self) -> int:
@@ -133,10 +156,17 @@ class World:
         """(N, N) depth of the support below the surface [m]."""
         return self.height_m - self.support_m
 
+    @property
+    def failure_height_m(self) -> np.ndarray:
+        """(N, N) critical unsupported face height 4 c / (rho g) tan(45 + phi / 2) of undisturbed ground [m]."""
+        gamma_kn_m3 = self.material.density_kg_m3 * GRAVITY_MPS2 / 1000.0
+        return self.cohesion_kpa * (4.0 / gamma_kn_m3 * math.tan(math.radians(self.material.failure_angle_deg)))
+
     def copy(self) -> World:
-        """Independent copy (three array copies, ~0.35 MB; material and geometry are immutable)."""
+        """Independent copy (the mutable arrays are copied; material fields, labels and geometry are not mutated)."""
         return World(self.height_m.copy(), self.support_m.copy(), self.loosened.copy(), self.material,
-                     self.cell_size_m, self.floor_m, self.geometry)
+                     self.cell_size_m, self.floor_m, self.geometry, self.cutting_kpa, self.cohesion_kpa,
+                     self.pocket_m.copy(), self.pocket_id)
 
     def volume_m3(self) -> float:
         """Sum of surface heights x cell area [m3] (relative to z = 0; conserved by relaxation)."""
@@ -171,13 +201,25 @@ def hidden_params(world: World) -> dict[str, np.ndarray | float]:
         "cohesion_kpa": float(m.cohesion_kpa),
         "cutting_kpa": float(m.cutting_kpa),
         "density_kg_m3": float(m.density_kg_m3),
+        "swell": float(m.swell),
         "failure_height_m": float(m.failure_height_m),
         "failure_angle_deg": float(m.failure_angle_deg),
         "support_m": world.support_m.copy(),
         "support_depth_m": world.support_depth_m,
         "loosened": world.loosened.copy(),
+        "cutting_kpa_map": world.cutting_kpa.copy(),
+        "cohesion_kpa_map": world.cohesion_kpa.copy(),
+        "pocket_m": world.pocket_m.copy(),
         "height_m": world.height_m.copy(),
     }
+
+
+def label_pockets(pocket_m: np.ndarray) -> np.ndarray:
+    """(N, N) int32 labels of the 8-connected pockets (``pocket_m`` > 0), 0 elsewhere."""
+    from scipy import ndimage
+
+    labels, _ = ndimage.label(pocket_m > 0.0, structure=np.ones((3, 3), bool))
+    return np.ascontiguousarray(labels, dtype=np.int32)
 
 
 # --------------------------------------------------------------------------------------
@@ -185,32 +227,41 @@ def hidden_params(world: World) -> dict[str, np.ndarray | float]:
 # --------------------------------------------------------------------------------------
 
 
-_K2_CACHE: dict[tuple[int, float], np.ndarray] = {}
-
-
 def _neg_quarter_k2(m: int, cell_size_m: float) -> np.ndarray:
-    """-0.25 |k|^2 (m, m) of the FFT grid (cached per size; read-only)."""
-    key = (m, cell_size_m)
-    out = _K2_CACHE.get(key)
-    if out is None:
-        k = 2.0 * math.pi * np.fft.fftfreq(m, d=cell_size_m)
-        out = -0.25 * (k[:, None] ** 2 + k[None, :] ** 2)
-        out.flags.writeable = False
-        if len(_K2_CACHE) > 64:
-            _K2_CACHE.clear()
-        _K2_CACHE[key] = out
-    return out
+    """-0.25 k^2 (m,) of the 1-D FFT frequencies of an m-point grid."""
+    k = 2.0 * math.pi * np.fft.fftfreq(m, d=cell_size_m)
+    return -0.25 * k**2
+
+
+def smooth_field_pair(rng: np.random.Generator, n: int, cell_size_m: float, corr_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Two independent fields of ``smooth_field``'s law from one complex transform: the filter is real and
+    even, so filtering noise_a + i noise_b gives field_a + i field_b."""
+    pad = int(math.ceil(2.0 * corr_m / cell_size_m))
+    m = n + 2 * pad
+    noise = rng.standard_normal((2, m, m))
+    spec = np.fft.fft2(noise[0] + 1j * noise[1])
+    g = portable_math.exp(_neg_quarter_k2(m, cell_size_m) * corr_m**2)
+    spec *= g[:, None] * g[None, :]
+    both = np.fft.ifft(np.fft.ifft(spec, axis=1)[:, pad : pad + n], axis=0)[pad : pad + n]
+    out = []
+    for part in (np.ascontiguousarray(both.real), np.ascontiguousarray(both.imag)):
+        std = part.std()
+        out.append((part - part.mean()) / (std if std > 0 else 1.0))
+    return out[0], out[1]
 
 
 def smooth_field(rng: np.random.Generator, n: int, cell_size_m: float, corr_m: float) -> np.ndarray:
     """(n, n) zero-mean, unit-std Gaussian random field with Gaussian covariance of length ``corr_m`` [m].
 
-    White noise filtered in Fourier space on a grid padded by 2 correlation lengths (no wrap-around)."""
+    White noise filtered in Fourier space on a grid padded by 2 correlation lengths (no wrap-around).
+    The Gaussian filter is separable, exp(-(kx^2 + ky^2) c^2 / 4) = exp(-kx^2 c^2 / 4) exp(-ky^2 c^2 / 4),
+    so it is built from two 1-D exponentials (2 m instead of m^2 evaluations of the portable exp)."""
     pad = int(math.ceil(2.0 * corr_m / cell_size_m))
     m = n + 2 * pad
     noise = rng.standard_normal((m, m))
     spec = np.fft.fft2(noise)
-    spec *= portable_math.exp(_neg_quarter_k2(m, cell_size_m) * corr_m**2)
+    g = portable_math.exp(_neg_quarter_k2(m, cell_size_m) * corr_m**2)
+    spec *= g[:, None] * g[None, :]
     # ifft2 = ifft over the last axis, then over the first; the first-axis pass runs only on the
     # kept columns (1-D transforms are independent per line, so this is bit-identical); the result
     # lands in an (m, m) buffer so mean and std reduce over the same memory layout as before
@@ -327,12 +378,26 @@ def _render_cached(geom: Geometry, cfg: MiniSlopeConfig) -> tuple[np.ndarray, np
 def sample_material(cfg: MiniSlopeConfig, rng: np.random.Generator) -> Material:
     """Draw the hidden material scalars uniformly from the config ranges (fixed draw order)."""
     mc = cfg.material
+    lo, hi = mc.cutting_kpa
     return Material(
         repose_deg=float(rng.uniform(*mc.repose_deg)),
         cohesion_kpa=float(rng.uniform(*mc.cohesion_kpa)),
-        cutting_kpa=float(rng.uniform(*mc.cutting_kpa)),
+        # log-uniform: resistances span an order of magnitude from loose sand to stiff clay
+        cutting_kpa=float(math.exp(rng.uniform(math.log(lo), math.log(hi)))),
         density_kg_m3=float(rng.uniform(*mc.density_kg_m3)),
+        swell=float(rng.uniform(*mc.swell)),
     )
+
+
+def reference_material(cfg: MiniSlopeConfig) -> Material:
+    """The neutral material every world of a geometry is settled with before its own material acts:
+    the lowest repose of the range (slopes no variant can hold relax) and the mid-range cohesion and
+    density. A variant with weaker ground keeps faces taller than it can hold; they stand until a
+    scoop disturbs them (hidden, and revealed by acting)."""
+    mc = cfg.material
+    return Material(repose_deg=mc.repose_deg[0], cohesion_kpa=0.5 * sum(mc.cohesion_kpa),
+                    cutting_kpa=math.sqrt(mc.cutting_kpa[0] * mc.cutting_kpa[1]),
+                    density_kg_m3=0.5 * sum(mc.density_kg_m3))
 
 
 def make_world(
@@ -360,9 +425,37 @@ def make_world(
     depth = np.maximum(depth, mc.support_depth_min_m)
     support = np.ascontiguousarray(height - deposit - depth)
     loose_mean = rng.uniform(*mc.loosened_mean)
-    loosened = np.clip(loose_mean + 0.15 * smooth_field(rng, n, cell, mc.loosened_corr_m), 0.0, 1.0)
+    loosened = np.clip(loose_mean + mc.loosened_std * smooth_field(rng, n, cell, mc.loosened_corr_m), 0.0, 1.0)
     loosened[dug] = 1.0
-    world = World(np.ascontiguousarray(height), support, np.ascontiguousarray(loosened), material, cell,
-                  w.floor_m, geometry)
-    settle(world, cfg)
-    return world
+    # material zones: log-normal fields about the world means, metres of correlation length
+    mat_corr = rng.uniform(*mc.material_corr_m)
+    cutting_f, cohesion_f = smooth_field_pair(rng, n, cell, mat_corr)
+    cutting = material.cutting_kpa * portable_math.exp(mc.material_field_std * cutting_f)
+    cohesion = material.cohesion_kpa * portable_math.exp(mc.material_field_std * cohesion_f)
+    # running pockets: the upper tail of a smooth field, thickest at its peaks
+    frac = rng.uniform(*mc.pocket_fraction)
+    thick = rng.uniform(*mc.pocket_thickness_m)
+    pocket_field = smooth_field(rng, n, cell, mc.pocket_corr_m)
+    # the initial surface is shaped by the neutral material alone, so every world of one geometry starts
+    # from the same heights whatever is hidden below (support, material and pockets act from the first scoop)
+    height = np.ascontiguousarray(height)
+    settle_neutral(height, cfg)
+    support = np.ascontiguousarray(np.minimum(support, height))
+    pocket = np.zeros((n, n))
+    if frac > 0.0:
+        thr = statistics.NormalDist().inv_cdf(1.0 - frac)
+        pocket = thick * np.clip((pocket_field - thr) / 0.5, 0.0, 1.0)
+        pocket = np.where(pocket > 0.02, np.minimum(pocket, height - support), 0.0)
+        pocket = np.ascontiguousarray(np.where(pocket > 0.02, pocket, 0.0))
+    return World(height, support, np.ascontiguousarray(loosened), material, cell, w.floor_m, geometry,
+                 np.ascontiguousarray(cutting), np.ascontiguousarray(cohesion), pocket)
+
+
+def settle_neutral(height_m: np.ndarray, cfg: MiniSlopeConfig) -> None:
+    """Settle ``height_m`` (N, N) in place with the reference material and no support: failure of faces
+    above its failure height, then relaxation to its repose angle (``reference_material``)."""
+    w = cfg.world
+    ref = reference_material(cfg)
+    ground = np.minimum(height_m, w.floor_m)
+    tmp = World(height_m, np.ascontiguousarray(ground), np.zeros_like(height_m), ref, w.cell_size_m, w.floor_m)
+    settle(tmp, cfg)

@@ -140,11 +140,39 @@ def test_ambiguity_pair_meets_fig1(stores):
     assert u[0].argmax() != u[1].argmax()
 
 
-def test_rollout_episodes_are_fresh_five_step(stores):
-    """Rollout episodes have exactly five scoops and no earlier history."""
-    idx = stores["rollout"].index()
-    assert (idx.groupby("episode_id").size() == panels.ROLLOUT_SCOOPS).all()
+def test_rollout_episodes_carry_measured_evidence_then_five_steps(stores):
+    """Rollout episodes open with the measured evidence scoops, then the five rollout steps; the
+    store records how many are evidence, and the protocol starts after them."""
+    from pbbench.protocols.rollout import episode_steps, measured_scoops
+
+    store = stores["rollout"]
+    idx = store.index()
+    assert (idx.groupby("episode_id").size() == panels.ROLLOUT_MEASURED + panels.ROLLOUT_SCOOPS).all()
     assert idx.groupby("episode_id").scoop_index.min().eq(1).all()
+    assert measured_scoops(store) == panels.ROLLOUT_MEASURED >= 3
+    steps = episode_steps(store, panels.ROLLOUT_SCOOPS)
+    assert (idx.loc[steps[0], "scoop_index"] == panels.ROLLOUT_MEASURED + 1).all()
+
+
+def test_matched_variants_share_the_reference_surface_before_the_target(monkeypatch):
+    """Every variant (not only variant 0) carries the group's reference heights on every cell the
+    target crop reads, after its own history; its history sweeps keep off those cells."""
+    from pbdata.generators.minislope.config import MiniSlopeConfig
+
+    builder = panels._Builder(MiniSlopeConfig(), "ablation", 0)
+    seen = []
+    restore = builder._restore_reference
+
+    def check(w, mask, reference):
+        seen.append(float(np.abs(w.height_m - reference)[mask].max()))  # what the history changed there
+        restore(w, mask, reference)
+        np.testing.assert_array_equal(w.height_m[mask], reference[mask])
+
+    monkeypatch.setattr(builder, "_restore_reference", check)
+    episodes = builder._unit_ablation(0, "train", 0, panels.GROUP_SIZE)
+    assert len(seen) == len(episodes) == panels.GROUP_SIZE
+    # the history left the target's view nearly untouched before the reference was set
+    assert max(seen) < 0.3
 
 
 def test_hidden_state_is_not_a_data_field(stores):

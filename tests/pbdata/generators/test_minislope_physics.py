@@ -78,7 +78,8 @@ def test_scoop_conserves_volume(worlds):
             led = res.ledger
             assert led.bucket_m3 == pytest.approx(led.cut_m3 + led.captured_m3 - led.spilled_m3, abs=1e-12)
             assert abs(before - after - led.bucket_m3 - led.left_world_m3) <= 1e-9 * abs(before)
-            assert res.bucket_volume_true_m3 == led.bucket_m3
+            # V is the payload in loose measure: between the bank volume and the bank volume fully swollen
+            assert led.bucket_m3 - 1e-12 <= res.bucket_volume_true_m3 <= world.material.swell * led.bucket_m3 + 1e-12
 
 
 def test_relaxation_leaves_no_supercritical_slope(worlds):
