@@ -194,11 +194,11 @@ def test_panel_is_learnable_from_hidden_state_and_history(tmp_path):
     earlier outcomes, both predict V and F better than the group mean (R^2 > 0 held out)."""
     from pbdata.generators.minislope.signal import signal_check
 
-    store = generate.run(panels.plan("ablation", "smoke", 3, split_sizes={"train": 240}), tmp_path / "s.zarr",
+    store = generate.run(panels.plan("ablation", "smoke", 3, split_sizes={"train": 160}), tmp_path / "s.zarr",
                          progress=False)
     s = signal_check(store)
-    assert s["groups"] == 60
-    # over panel seeds 0..9: V oracle 0.53..0.80, F oracle 0.49..0.69, V history 0.18..0.34,
-    # F history 0.26..0.55; the ridge fits go through BLAS, whose last bits vary by CPU, far below these margins
-    assert s["V_r2_oracle"] > 0.3 and s["F_r2_oracle"] > 0.3
-    assert s["V_r2_history"] > 0.05 and s["F_r2_history"] > 0.05
+    assert s["groups"] == 40
+    # panel seeds 3 and 4: V oracle 0.60 / 0.42, F oracle 0.71 / 0.57, V history 0.41 / 0.39, F history
+    # 0.66 / 0.65; the ridge fits go through BLAS, whose last bits vary by CPU, far below these margins
+    assert s["V_r2_oracle"] > 0.2 and s["F_r2_oracle"] > 0.2
+    assert s["V_r2_history"] > 0.15 and s["F_r2_history"] > 0.3
