@@ -104,9 +104,13 @@ def _expand(x: np.ndarray, action: np.ndarray) -> np.ndarray:
     return np.concatenate([x, xs**2] + [xs * acts[:, [j]] for j in range(acts.shape[1])], 1)
 
 
-def sweep_cells(action: np.ndarray, width_m: float = 1.35) -> np.ndarray:
-    """(N, 33, 25) bool: crop samples over the swept strip 0 <= u <= travel, |v| <= width / 2."""
+def sweep_cells(action: np.ndarray, width_m: float | None = None) -> np.ndarray:
+    """(N, 33, 25) bool: crop samples over the swept strip 0 <= u <= travel, |v| <= width / 2 (default:
+    the configured bucket width)."""
+    from pbdata.generators.minislope.config import BucketConfig
     from pbdata.schema import CROP_SHAPE, CropGrid
+
+    width_m = BucketConfig().width_m if width_m is None else width_m
 
     g = CropGrid()
     u = g.u0_m + g.du_m * np.arange(CROP_SHAPE[0])

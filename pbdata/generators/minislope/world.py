@@ -227,10 +227,12 @@ def label_pockets(pocket_m: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 
 
-def _neg_quarter_k2(m: int, cell_size_m: float) -> np.ndarray:
-    """-0.25 k^2 (m,) of the 1-D FFT frequencies of an m-point grid."""
+def _gaussian_filter(m: int, cell_size_m: float, corr_m: float) -> np.ndarray:
+    """(m, m) Fourier filter exp(-(kx^2 + ky^2) c^2 / 4) of an m-point grid, built from its two 1-D
+    factors (separable: 2 m instead of m^2 evaluations of the portable exp)."""
     k = 2.0 * math.pi * np.fft.fftfreq(m, d=cell_size_m)
-    return -0.25 * k**2
+    g = portable_math.exp(-0.25 * k**2 * corr_m**2)
+    return g[:, None] * g[None, :]
 
 
 def smooth_field_pair(rng: np.random.Generator, n: int, cell_size_m: float, corr_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -240,8 +242,7 @@ def smooth_field_pair(rng: np.random.Generator, n: int, cell_size_m: float, corr
     m = n + 2 * pad
     noise = rng.standard_normal((2, m, m))
     spec = np.fft.fft2(noise[0] + 1j * noise[1])
-    g = portable_math.exp(_neg_quarter_k2(m, cell_size_m) * corr_m**2)
-    spec *= g[:, None] * g[None, :]
+    spec *= _gaussian_filter(m, cell_size_m, corr_m)
     both = np.fft.ifft(np.fft.ifft(spec, axis=1)[:, pad : pad + n], axis=0)[pad : pad + n]
     out = []
     for part in (np.ascontiguousarray(both.real), np.ascontiguousarray(both.imag)):
@@ -253,15 +254,13 @@ def smooth_field_pair(rng: np.random.Generator, n: int, cell_size_m: float, corr
 def smooth_field(rng: np.random.Generator, n: int, cell_size_m: float, corr_m: float) -> np.ndarray:
     """(n, n) zero-mean, unit-std Gaussian random field with Gaussian covariance of length ``corr_m`` [m].
 
-    White noise filtered in Fourier space on a grid padded by 2 correlation lengths (no wrap-around).
-    The Gaussian filter is separable, exp(-(kx^2 + ky^2) c^2 / 4) = exp(-kx^2 c^2 / 4) exp(-ky^2 c^2 / 4),
-    so it is built from two 1-D exponentials (2 m instead of m^2 evaluations of the portable exp)."""
+    White noise filtered in Fourier space (``_gaussian_filter``) on a grid padded by 2 correlation
+    lengths (no wrap-around)."""
     pad = int(math.ceil(2.0 * corr_m / cell_size_m))
     m = n + 2 * pad
     noise = rng.standard_normal((m, m))
     spec = np.fft.fft2(noise)
-    g = portable_math.exp(_neg_quarter_k2(m, cell_size_m) * corr_m**2)
-    spec *= g[:, None] * g[None, :]
+    spec *= _gaussian_filter(m, cell_size_m, corr_m)
     # ifft2 = ifft over the last axis, then over the first; the first-axis pass runs only on the
     # kept columns (1-D transforms are independent per line, so this is bit-identical); the result
     # lands in an (m, m) buffer so mean and std reduce over the same memory layout as before
