@@ -59,6 +59,7 @@ several candidate actions from one pre-action state.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import TYPE_CHECKING
 
@@ -523,6 +524,7 @@ def _to_quanta(x_m: float) -> int:
     return math.floor(x_m * _PER_M + 0.5)
 
 
+@functools.lru_cache(maxsize=256)
 def _relax_quanta(repose_deg: float, cell_size_m: float, tol_m: float) -> tuple[int, int]:
     """(critical drop, tolerance) of ``repose_deg`` on ``cell_size_m`` cells, in whole quanta (nearest)."""
     return _to_quanta(cell_size_m * math.tan(math.radians(repose_deg))), _to_quanta(tol_m)
@@ -877,11 +879,13 @@ def _remove(h, s, loos, labels, rows, cols, zb, du, travel, spill_len, swell):
 def _label_crop(labels, ex, ey, ch, sh, cell, u0, u1, v0, v1):
     """Set bit 4 on cells whose centre lies in the crop rectangle [u0, u1] x [v0, v1]; returns its box."""
     n = labels.shape[0]
-    ext = max(abs(u0), abs(u1)) + max(abs(v0), abs(v1))
-    r0 = max(0, int(math.floor((ey - ext) / cell)))
-    r1 = min(n, int(math.ceil((ey + ext) / cell)) + 1)
-    c0 = max(0, int(math.floor((ex - ext) / cell)))
-    c1 = min(n, int(math.ceil((ex + ext) / cell)) + 1)
+    # cells whose centres can lie in the rotated rectangle: its corners' bounding box, one cell wider
+    xs = (u0 * ch - v0 * sh, u0 * ch - v1 * sh, u1 * ch - v0 * sh, u1 * ch - v1 * sh)
+    ys = (u0 * sh + v0 * ch, u0 * sh + v1 * ch, u1 * sh + v0 * ch, u1 * sh + v1 * ch)
+    r0 = max(0, int(math.floor((ey + min(ys)) / cell)) - 1)
+    r1 = min(n, int(math.ceil((ey + max(ys)) / cell)) + 1)
+    c0 = max(0, int(math.floor((ex + min(xs)) / cell)) - 1)
+    c1 = min(n, int(math.ceil((ex + max(xs)) / cell)) + 1)
     lr0, lr1, lc0, lc1 = n, -1, n, -1
     for r in range(r0, r1):
         y = (r + 0.5) * cell - ey
@@ -896,7 +900,7 @@ def _label_crop(labels, ex, ey, ch, sh, cell, u0, u1, v0, v1):
 
 
 @njit(cache=True)
-def _fail_kernel(h, s, loos, labels, r0, r1, c0, c1, hf_map, loose_coh_drop, tan_beta, tan_phi, cell, path_cells,
+def _fail_kernel(h, s, loos, labels, r0, r1, c0, c1, coh, hf_per_kpa, loose_coh_drop, tan_beta, tan_phi, cell, path_cells,
                  capture_frac, need_touch, hmin_ref, fr0, fr1, fc0, fc1):
     """Localized failure in the region [r0, r1) x [c0, c1) (Jacobi: all cells judged on the same surface).
 
@@ -919,7 +923,7 @@ def _fail_kernel(h, s, loos, labels, r0, r1, c0, c1, hf_map, loose_coh_drop, tan
             hc = h[r, c]
             if hc <= s[r, c]:
                 continue
-            hf = hf_map[r, c] * (1.0 - loose_coh_drop * loos[r, c])
+            hf = (coh[r, c] * hf_per_kpa) * (1.0 - loose_coh_drop * loos[r, c])
             relief = hc - hmin_ref
             if relief <= hf:
                 continue
@@ -1127,6 +1131,46 @@ def _mark_loosened(h, before, r0, c0, loos, thresh):
                 loos[r0 + i, c0 + j] = 1.0
 
 
+@njit(cache=True)
+def _relax_stage_kernel(h, s, loos, labels, label_box, loose_box, box, band, crit, crit2, half_gain, tol, max_sweeps,
+                        floor_m, margin, thresh, slump):
+    """The relax stage (``_relax``) in one call: relaxation from ``box``, loosening of what moved inside
+    ``loose_box``, then (``slump``) the loose walls in ``band`` slumping at ``crit2`` for ``_SLUMP_SWEEPS``
+    sweeps and a last relaxation from what the slump changed. Returns (sweeps, cell_updates,
+    converged, left_quanta, ur0, ur1, uc0, uc1, footprint and crop height sums before, after)."""
+    n = h.shape[0]
+    fp0, crop0 = _region_sums(h, labels, label_box[0], label_box[1], label_box[2], label_box[3])
+    lr0, lr1, lc0, lc1 = loose_box
+    before = h[lr0:lr1, lc0:lc1].copy()
+    sweeps, updates, converged, left, ur0, ur1, uc0, uc1 = _relax_kernel(
+        h, s, crit, half_gain, tol, box[0], box[1], box[2], box[3], max_sweeps, floor_m, margin)
+    _mark_loosened(h, before, lr0, lc0, loos, thresh)
+    if slump:
+        # the loose walls of the cut slump on to their lower repose angle; firm ground and everything
+        # outside the band hold (their support is their surface for this pass)
+        b0, b1, d0, d1 = band
+        movable = h.copy()
+        for r in range(b0, b1):
+            for c in range(d0, d1):
+                if loos[r, c] >= 0.5:
+                    movable[r, c] = s[r, c]
+        o2 = _relax_kernel(h, movable, crit2, half_gain, tol, b0, b1, d0, d1, _SLUMP_SWEEPS, floor_m, margin)
+        sweeps, updates, left = sweeps + o2[0], updates + o2[1], left + o2[3]  # a slump cut short is no failure
+        if o2[5] > o2[4]:
+            # a slumped cell can leave a firm neighbour standing steeper than the repose angle: relax
+            # everything once more from what the slump changed, so the world invariant holds
+            # (the box grows by one cell: an edge from a changed cell to its unchanged neighbour must be seen)
+            o3 = _relax_kernel(h, s, crit, half_gain, tol, max(0, o2[4] - 1), min(n, o2[5] + 1), max(0, o2[6] - 1),
+                               min(n, o2[7] + 1), max_sweeps, floor_m, margin)
+            sweeps, updates, converged, left = sweeps + o3[0], updates + o3[1], converged and o3[2], left + o3[3]
+            # an empty first box is (0, 0, 0, 0), so the union then starts at the origin (a superset: harmless)
+            ur0, ur1, uc0, uc1 = min(ur0, o2[4]), max(ur1, o2[5]), min(uc0, o2[6]), max(uc1, o2[7])
+            if o3[5] > o3[4]:
+                ur0, ur1, uc0, uc1 = min(ur0, o3[4]), max(ur1, o3[5]), min(uc0, o3[6]), max(uc1, o3[7])
+    fp1, crop1 = _region_sums(h, labels, label_box[0], label_box[1], label_box[2], label_box[3])
+    return sweeps, updates, converged, left, ur0, ur1, uc0, uc1, fp0, crop0, fp1, crop1
+
+
 # --------------------------------------------------------------------------------------
 # stages
 # --------------------------------------------------------------------------------------
@@ -1207,31 +1251,123 @@ def _sample_resistance(world: World, rows: np.ndarray, cols: np.ndarray, cfg: Mi
 @njit(cache=True)
 def _resistance_kernel(kmap, loos, rows, cols, log_keep):
     """``_sample_resistance``: exp(L log_keep) by its Taylor series (|L log_keep| <= 2.3 for drops up to
-    0.9; 24 terms leave < 1e-16 relative), multiplies and adds only, so every CPU gives the same bits."""
-    out = np.zeros(rows.shape)
-    for k in range(rows.shape[0]):
-        for m in range(rows.shape[1]):
-            r = rows[k, m]
-            if r < 0:
-                continue
-            x = loos[r, cols[k, m]] * log_keep
-            term = 1.0
-            total = 1.0
-            for j in range(1, 25):
-                term = term * x / j
-                total += term
-            out[k, m] = kmap[r, cols[k, m]] * total
-    return out
+    0.9; 24 terms leave < 1e-16 relative), multiplies and divides only, so every CPU gives the same bits.
+    Firm cells (L = 0: factor exactly 1) and fully loose ones (L = 1: one shared factor) skip the
+    series; the rest run it term by term across all samples at once, which the compiler vectorises
+    (element-wise IEEE operations give the same bits at any vector width)."""
+    n = rows.size
+    out = np.zeros(n)
+    idx = np.empty(n, np.int64)
+    x = np.empty(n)
+    full = 1.0
+    term = 1.0
+    for j in range(1, 25):
+        term = term * log_keep / j
+        full += term
+    count = 0
+    for i in range(n):
+        r = rows.flat[i]
+        if r < 0:
+            continue
+        c = cols.flat[i]
+        lv = loos[r, c]
+        if lv == 0.0:
+            out[i] = kmap[r, c]
+        elif lv == 1.0:
+            out[i] = kmap[r, c] * full
+        else:
+            idx[count] = i
+            x[count] = lv * log_keep
+            count += 1
+    term_v = np.ones(count)
+    total = np.ones(count)
+    xs = x[:count]
+    for j in range(1, 25):
+        for k in range(count):
+            term_v[k] = term_v[k] * xs[k] / j
+            total[k] += term_v[k]
+    for k in range(count):
+        i = idx[k]
+        out[i] = kmap[rows.flat[i], cols.flat[i]] * total[k]
+    return out.reshape(rows.shape)
 
 
 def _entry_failure_height_m(world: World, rows: np.ndarray, cols: np.ndarray) -> float:
     """Mean failure height of the undisturbed ground under the sweep samples [m] (0 if none on the world)."""
-    on = rows >= 0
-    if not on.any():
+    count, c = _gather_mean(world.cohesion_kpa, rows, cols)
+    if count == 0:
         return 0.0
     gamma_kn_m3 = world.material.density_kg_m3 * GRAVITY_MPS2 / 1000.0
-    c = float(world.cohesion_kpa[rows[on], cols[on]].mean())
     return 4.0 * c / gamma_kn_m3 * math.tan(math.radians(world.material.failure_angle_deg))
+
+
+@njit(cache=True, inline="always")
+def _pairwise_leaf(a, i0, n):
+    """numpy's pairwise sum of a[i0:i0 + n] for n <= 128: eight partial sums, then the rest in order."""
+    if n < 8:
+        res = -0.0
+        for i in range(i0, i0 + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[i0], a[i0 + 1], a[i0 + 2], a[i0 + 3]
+    r4, r5, r6, r7 = a[i0 + 4], a[i0 + 5], a[i0 + 6], a[i0 + 7]
+    i = 8
+    while i < n - n % 8:
+        j = i0 + i
+        r0, r1, r2, r3 = r0 + a[j], r1 + a[j + 1], r2 + a[j + 2], r3 + a[j + 3]
+        r4, r5, r6, r7 = r4 + a[j + 4], r5 + a[j + 5], r6 + a[j + 6], r7 + a[j + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[i0 + i]
+        i += 1
+    return res
+
+
+@njit(cache=True)
+def _pairwise_sum(a, n):
+    """Sum of a[:n] in numpy's pairwise order (halves cut to multiples of 8 down to blocks of 128), so
+    a mean computed here has the bits ``np.mean`` gives. Iterative: numba's cache cannot hold a
+    self-recursive function (loading one crashed the process)."""
+    start = np.empty(128, np.int64)
+    size = np.empty(128, np.int64)
+    done = np.zeros(128, np.bool_)
+    part = np.empty(128)
+    top, parts = 0, 0
+    start[0], size[0] = 0, n
+    while top >= 0:
+        i0, m = start[top], size[top]
+        if m <= 128:
+            part[parts] = _pairwise_leaf(a, i0, m)
+            parts += 1
+            top -= 1
+        elif done[top]:
+            part[parts - 2] = part[parts - 2] + part[parts - 1]  # left half + right half
+            parts -= 1
+            top -= 1
+        else:
+            done[top] = True
+            m2 = m // 2
+            m2 -= m2 % 8
+            start[top + 1], size[top + 1], done[top + 1] = i0 + m2, m - m2, False  # right: evaluated second
+            start[top + 2], size[top + 2], done[top + 2] = i0, m2, False
+            top += 2
+    return part[0]
+
+
+@njit(cache=True)
+def _gather_mean(field, rows, cols):
+    """(count, mean) of ``field`` at the sweep samples on the world (rows >= 0), in sample order."""
+    buf = np.empty(rows.size)
+    count = 0
+    for k in range(rows.shape[0]):
+        for m in range(rows.shape[1]):
+            if rows[k, m] >= 0:
+                buf[count] = field[rows[k, m], cols[k, m]]
+                count += 1
+    if count == 0:
+        return 0, 0.0
+    return count, _pairwise_sum(buf, count) / count
 
 
 def _cut(world: World, action: Action, cfg: MiniSlopeConfig) -> _Cut:
@@ -1262,7 +1398,7 @@ def _cut(world: World, action: Action, cfg: MiniSlopeConfig) -> _Cut:
 
 def _pocket(world: World, cut: _Cut, cfg: MiniSlopeConfig, dry: bool = False) -> _Pocket:
     """Run-out of the hidden loose pockets the sweep opened (``_pocket_kernel``)."""
-    if cut.box[1] <= cut.box[0] or not world.pocket_m.any():
+    if cut.box[1] <= cut.box[0] or not _any_nonzero(world.pocket_m):
         return _Pocket(0.0, 0.0, 0.0, 0.0, (0, 0, 0, 0))
     reach = int(math.floor(cfg.material.pocket_reach_m / world.cell_size_m))
     # the pocket runs once the lip has passed: its material lands on the trench floor, not in the bucket
@@ -1273,6 +1409,16 @@ def _pocket(world: World, cut: _Cut, cfg: MiniSlopeConfig, dry: bool = False) ->
     return _Pocket(moved * a, captured * a, q_fp * a, q_crop * a, (br0, br1, bc0, bc1))
 
 
+@njit(cache=True)
+def _any_nonzero(a):
+    """``a.any()`` for a 2-D float array, stopping at the first non-zero cell."""
+    for r in range(a.shape[0]):
+        for c in range(a.shape[1]):
+            if a[r, c] != 0.0:
+                return True
+    return False
+
+
 def pocket_runout_m3(world: World, action: Action, cfg: MiniSlopeConfig) -> float:
     """Pocket volume that would run into the trench if ``action`` were executed now [m3] (hidden
     connectivity oracle; the world is not changed). Counts every pocket under the sweep's cells."""
@@ -1281,7 +1427,7 @@ def pocket_runout_m3(world: World, action: Action, cfg: MiniSlopeConfig) -> floa
     labels = np.zeros((n, n), np.uint8)
     on = rows >= 0
     labels[rows[on], cols[on]] = FOOTPRINT
-    if not on.any() or not world.pocket_m.any():
+    if not on.any() or not _any_nonzero(world.pocket_m):
         return 0.0
     reach = int(math.floor(cfg.material.pocket_reach_m / world.cell_size_m))
     out = _pocket_kernel(world.height_m, world.support_m, world.loosened, world.pocket_m, world.pocket_id, labels,
@@ -1298,7 +1444,8 @@ def _fail(world: World, cut: _Cut, cfg: MiniSlopeConfig) -> _Fail:
     out = _fail_kernel(
         world.height_m, world.support_m, world.loosened, cut.labels,
         max(0, fr0 - mg), min(n, fr1 + mg), max(0, fc0 - mg), min(n, fc1 + mg),
-        world.failure_height_m, cfg.material.loose_cohesion_drop, math.tan(math.radians(mat.failure_angle_deg)),
+        world.cohesion_kpa, world.failure_height_per_kpa, cfg.material.loose_cohesion_drop,
+        math.tan(math.radians(mat.failure_angle_deg)),
         math.tan(math.radians(mat.repose_deg)), cell, cfg.failure.path_cells, cfg.bucket.capture_frac, True, cut.hmin_m, fr0, fr1, fc0, fc1,
     )  # fmt: skip
     moved, captured, q_fp, q_crop, br0, br1, bc0, bc1 = out
@@ -1344,43 +1491,17 @@ def _relax(world: World, cut: _Cut, pocket: _Pocket, fail: _Fail, cfg: MiniSlope
     c0, c1 = max(0, min(fc0, bc0) - 1), min(n, max(fc1, bc1) + 1)
     mg = cfg.failure.margin_cells
     loose_box = (max(0, fr0 - mg), min(n, fr1 + mg), max(0, fc0 - mg), min(n, fc1 + mg))
-    rc = cfg.relax
-    crit, tol = _relax_quanta(world.material.repose_deg, world.cell_size_m, rc.tol_m)
-    h = world.height_m
-    # the volume change of the labelled regions is the net edge-flux ledger (antisymmetric fluxes telescope)
-    fp0, crop0 = _region_sums(h, cut.labels, *cut.label_box)
-    lr0, lr1, lc0, lc1 = loose_box
-    before = h[lr0:lr1, lc0:lc1].copy()
-    out = _relax_kernel(h, world.support_m, crit, _half_gain(rc.flux_gain), tol, r0, r1, c0, c1, rc.max_sweeps,
-                        world.floor_m, _REGION_MARGIN)
-    _mark_loosened(h, before, lr0, lc0, world.loosened, cfg.material.loosen_threshold_m)
-    sweeps, updates, converged, left, ur0, ur1, uc0, uc1 = out
+    rc, mat = cfg.relax, world.material
+    crit, tol = _relax_quanta(mat.repose_deg, world.cell_size_m, rc.tol_m)
     drop = cfg.material.loose_repose_drop_deg
-    if drop > 0.0:
-        # the loose walls of the cut slump on to their lower repose angle; firm ground and everything
-        # outside the band hold (their support is their surface for this pass)
-        g = _SLUMP_BAND_CELLS
-        b0, b1, d0, d1 = max(0, fr0 - g), min(n, fr1 + g), max(0, fc0 - g), min(n, fc1 + g)
-        movable = np.ascontiguousarray(h.copy())
-        band = (slice(b0, b1), slice(d0, d1))
-        movable[band] = np.where(world.loosened[band] >= 0.5, world.support_m[band], h[band])
-        crit2, _ = _relax_quanta(max(world.material.repose_deg - drop, 1.0), world.cell_size_m, rc.tol_m)
-        out2 = _relax_kernel(h, movable, crit2, _half_gain(rc.flux_gain), tol, b0, b1, d0, d1, _SLUMP_SWEEPS,
-                             world.floor_m, _REGION_MARGIN)
-        sweeps, updates = sweeps + out2[0], updates + out2[1]  # a slump cut short by its sweep budget is not a failure
-        left += out2[3]
-        if out2[5] > out2[4]:
-            # a slumped cell can leave a firm neighbour standing steeper than the repose angle: relax
-            # everything once more from what the slump changed, so the world invariant holds
-            # (the box grows by one cell: an edge from a changed cell to its unchanged neighbour must be seen)
-            out3 = _relax_kernel(h, world.support_m, crit, _half_gain(rc.flux_gain), tol, max(0, out2[4] - 1),
-                                 min(n, out2[5] + 1), max(0, out2[6] - 1), min(n, out2[7] + 1), rc.max_sweeps,
-                                 world.floor_m, _REGION_MARGIN)
-            sweeps, updates, converged, left = sweeps + out3[0], updates + out3[1], converged and out3[2], left + out3[3]
-            for o in (out2, out3):
-                if o[5] > o[4]:
-                    ur0, ur1, uc0, uc1 = min(ur0, o[4]), max(ur1, o[5]), min(uc0, o[6]), max(uc1, o[7])
-    fp1, crop1 = _region_sums(h, cut.labels, *cut.label_box)
+    crit2 = _relax_quanta(max(mat.repose_deg - drop, 1.0), world.cell_size_m, rc.tol_m)[0] if drop > 0.0 else crit
+    g = _SLUMP_BAND_CELLS
+    band = (max(0, fr0 - g), min(n, fr1 + g), max(0, fc0 - g), min(n, fc1 + g))
+    # the volume change of the labelled regions is the net edge-flux ledger (antisymmetric fluxes telescope)
+    out = _relax_stage_kernel(world.height_m, world.support_m, world.loosened, cut.labels, cut.label_box, loose_box,
+                              (r0, r1, c0, c1), band, crit, crit2, _half_gain(rc.flux_gain), tol, rc.max_sweeps,
+                              world.floor_m, _REGION_MARGIN, cfg.material.loosen_threshold_m, drop > 0.0)
+    sweeps, updates, converged, left, ur0, ur1, uc0, uc1, fp0, crop0, fp1, crop1 = out
     a = world.cell_size_m**2
     stats = RelaxStats(sweeps, updates, converged, left * QUANTUM_M * a, (ur0, ur1, uc0, uc1))
     return _Relax(stats, (fp1 - fp0) * a, (crop1 - crop0) * a)
@@ -1402,9 +1523,9 @@ def _measure(
     f_true = max(float(cut.station_force_kn.max(initial=0.0)), f_end)
     q_fp = pocket.q_fp_m3 + fail.q_fp_m3 + rel.q_fp_m3
     q_crop = pocket.q_crop_m3 + fail.q_crop_m3 + rel.q_crop_m3
-    z = np.clip(rng.standard_normal(2), -ms.noise_clip_sigma, ms.noise_clip_sigma)
-    v_meas = max(0.0, v_true * (1.0 + ms.volume_noise_rel * z[0]))
-    f_meas = max(0.0, f_true * (1.0 + ms.force_noise_rel * z[1]))
+    z_v, z_f = (min(max(float(z), -ms.noise_clip_sigma), ms.noise_clip_sigma) for z in rng.standard_normal(2))
+    v_meas = max(0.0, v_true * (1.0 + ms.volume_noise_rel * z_v))
+    f_meas = max(0.0, f_true * (1.0 + ms.force_noise_rel * z_f))
     ledger = ScoopLedger(
         cut_m3=cut.cut_m3, captured_m3=captured, spilled_m3=spilled_m3, bucket_m3=bucket_bank,
         left_world_m3=rel.stats.left_world_m3, failure_m3=fail.moved_m3 + pocket.moved_m3, q_footprint_m3=q_fp,
@@ -1439,7 +1560,7 @@ def settle(world: World, cfg: MiniSlopeConfig, passes: int = 3) -> RelaxStats:
     for _ in range(passes):
         hmin = float(world.height_m.min())
         out = _fail_kernel(world.height_m, world.support_m, world.loosened, labels, 0, n, 0, n,
-                           world.failure_height_m, cfg.material.loose_cohesion_drop, tan_beta,
+                           world.cohesion_kpa, world.failure_height_per_kpa, cfg.material.loose_cohesion_drop, tan_beta,
                            math.tan(math.radians(mat.repose_deg)), cell,
                            cfg.failure.path_cells, 0.0, False, hmin, 0, n, 0, n)
         stats = relax(world.height_m, world.support_m, mat.repose_deg, cell, None, cfg.relax.flux_gain,

@@ -157,10 +157,15 @@ class World:
         return self.height_m - self.support_m
 
     @property
+    def failure_height_per_kpa(self) -> float:
+        """Failure height per kPa of cohesion, 4 / (rho g) tan(45 + phi / 2) [m/kPa]."""
+        gamma_kn_m3 = self.material.density_kg_m3 * GRAVITY_MPS2 / 1000.0
+        return 4.0 / gamma_kn_m3 * math.tan(math.radians(self.material.failure_angle_deg))
+
+    @property
     def failure_height_m(self) -> np.ndarray:
         """(N, N) critical unsupported face height 4 c / (rho g) tan(45 + phi / 2) of undisturbed ground [m]."""
-        gamma_kn_m3 = self.material.density_kg_m3 * GRAVITY_MPS2 / 1000.0
-        return self.cohesion_kpa * (4.0 / gamma_kn_m3 * math.tan(math.radians(self.material.failure_angle_deg)))
+        return self.cohesion_kpa * self.failure_height_per_kpa
 
     def copy(self) -> World:
         """Independent copy (the mutable arrays are copied; material fields, labels and geometry are not mutated)."""
