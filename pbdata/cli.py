@@ -1,4 +1,4 @@
-"""`pbdata` command line: generate, info, validate, view (import-scans joins later).
+"""`pbdata` command line: generate, import-scans, render-scans, info, validate, view.
 
 Entry points only wire parts together; the work lives in pbdata's modules.
 """
@@ -56,7 +56,53 @@ def _parser() -> argparse.ArgumentParser:
     _common_generate_flags(ms)
     mpm = gsub.add_parser("mpm", help="Newton/MPM granular excavation collection (paper App. C); needs the mpm extra")
     _common_generate_flags(mpm)
+    _scan_parsers(sub)
     return p
+
+
+def _scan_parsers(sub) -> None:
+    """`import-scans` and `render-scans` (pbdata.loaders.scans, docs/scans.md)."""
+    imp = sub.add_parser(
+        "import-scans", help="import real pre/post pile scans and a bucket log into a new store (scans extra)",
+        description="Grid the scans named by SCANS_DIR/manifest.csv into schema records (docs/scans.md). A bad row "
+                    "is kept as an invalid record with its reason; the last line counts them.")
+    imp.add_argument("scans_dir", help="folder holding manifest.csv (scan paths are relative to it)")
+    imp.add_argument("--out", required=True, help="path of the zarr store to write")
+    mode = imp.add_mutually_exclusive_group()
+    mode.add_argument("--resume", action="store_true", help="continue an interrupted import made with the same flags")
+    mode.add_argument("--overwrite", action="store_true", help="replace an existing pbdata store at --out")
+    imp.add_argument("--statistic", default="mean",
+                     help="cell height from its points: max, min, mean, median or pNN, e.g. p90 (default mean)")
+    imp.add_argument("--min-points", type=_positive, default=1, help="points a cell needs to be valid (default 1)")
+    imp.add_argument("--outlier-k", type=float, default=3.5,
+                     help="per-cell robust z-score cut-off, |z - median| > k * 1.4826 MAD (default 3.5; 0: off)")
+    imp.add_argument("--icp", action="store_true", help="refine each post scan onto its pre scan outside the dig footprint")
+    imp.add_argument("--source", default="real", help="source label of the records (default real)")
+    imp.add_argument("--split-seed", type=_non_negative, default=0,
+                     help="seed of the train/dev/heldout segment split (a manifest split column fixes it instead)")
+    imp.add_argument("--split-segments", default="32:8:20", metavar="TRAIN:DEV:HELDOUT",
+                     help="relative segment shares of the split (default 32:8:20, the paper's)")
+    imp.add_argument("--workers", type=_positive, default=None, help="processes gridding segments (default: one per core)")
+    imp.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+    ren = sub.add_parser(
+        "render-scans", help="render a store's records into scan files and a manifest with a simulated scanner",
+        description="Write what a terrestrial scanner would see of each record's pre and post crops (range noise, "
+                    "dropout, occlusion, registration error) as PLY/LAS/E57/... with a manifest.csv that "
+                    "`pbdata import-scans` reads (docs/scans.md).")
+    ren.add_argument("store", help="path of a pbdata zarr store (MiniSlope, MPM or any other)")
+    ren.add_argument("--out", required=True, help="folder to write manifest.csv and scans/ into")
+    ren.add_argument("--seed", type=_non_negative, default=0, help="seed of noise, dropout and registration errors")
+    ren.add_argument("--formats", default="las,ply,e57",
+                     help="comma-separated formats used in turn, record by record: las, laz, ply, e57, xyz, csv")
+    ren.add_argument("--max-segments", type=_positive, default=None, help="render only the first N segments")
+    ren.add_argument("--angular-step-deg", type=float, default=0.3, help="angle between rays (default 0.3)")
+    ren.add_argument("--range-noise-m", type=float, default=0.005, help="range noise s.d. (default 0.005)")
+    ren.add_argument("--dropout", type=float, default=0.05, help="probability a return is lost (default 0.05)")
+    ren.add_argument("--registration-error-m", type=float, default=0.02,
+                     help="s.d. of each scan's registration error per axis (default 0.02)")
+    ren.add_argument("--overwrite", action="store_true", help="replace an earlier render at --out")
+    ren.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def _common_generate_flags(p: argparse.ArgumentParser) -> None:
@@ -206,7 +252,44 @@ def _run(args: argparse.Namespace) -> int:
         store = generate.run(p, args.out, mode=mode, progress=not args.no_progress, workers=args.workers)
         print(f"{args.out}: {store.n_records} records, {store.n_episodes} segments, hash {store.content_hash[:16]}")
         return 0
+    if args.command in ("import-scans", "render-scans"):
+        return _run_scans(args)
     raise AssertionError(args.command)  # argparse rejects unknown commands
+
+
+def _run_scans(args: argparse.Namespace) -> int:
+    from pbdata.loaders import scans
+
+    if args.command == "render-scans":
+        try:
+            cfg = scans.ScannerConfig(angular_step_deg=args.angular_step_deg, range_noise_m=args.range_noise_m,
+                                      dropout=args.dropout, registration_error_m=args.registration_error_m)
+        except ValueError as e:
+            raise scans.ScanError(f"render-scans: {e}") from None
+        formats = tuple(f.strip().lower() for f in args.formats.split(",") if f.strip())
+        manifest = scans.render_store(args.store, args.out, seed=args.seed, cfg=cfg, formats=formats,
+                                      max_segments=args.max_segments, overwrite=args.overwrite,
+                                      progress=not args.no_progress)
+        print(f"{manifest}: {sum(1 for _ in open(manifest)) - 1} scoops; import with "
+              f"`pbdata import-scans {manifest.parent} --out STORE`")
+        return 0
+    try:
+        shares = tuple(int(x) for x in args.split_segments.split(":"))
+    except ValueError:
+        raise scans.ScanError(f"--split-segments: expected three integers TRAIN:DEV:HELDOUT, e.g. 32:8:20, got "
+                              f"{args.split_segments!r}") from None
+    try:
+        cfg = scans.ImportConfig(
+            grid=scans.GridConfig(statistic=args.statistic, min_points=args.min_points, outlier_k=args.outlier_k),
+            icp=scans.IcpConfig(enabled=args.icp), source=args.source, split_seed=args.split_seed,
+            split_segments=shares)
+    except ValueError as e:
+        raise scans.ScanError(f"import-scans: {e}") from None
+    mode = "resume" if args.resume else "overwrite" if args.overwrite else "create"
+    store = scans.import_scans(args.scans_dir, args.out, cfg, mode=mode, progress=not args.no_progress,
+                               workers=args.workers)
+    print(scans.summary(store))
+    return 0
 
 
 def _predictor(path: str):

@@ -17,18 +17,31 @@ from pbdata.loaders.scans.errors import ScanError
 from pbdata.loaders.scans.formats import PointCloud, read_points, write_points
 from pbdata.loaders.scans.grid import GridConfig, WorldGrid, crop, grid_points, net_volume_m3
 from pbdata.loaders.scans.icp import IcpConfig, IcpResult, align
+from pbdata.loaders.scans.importer import ImportConfig, import_scans, plan, scan_metadata, summary
+from pbdata.loaders.scans.manifest import REQUIRED_COLUMNS, Manifest, read_manifest
+from pbdata.loaders.scans.render import ScannerConfig, render_store
 
 __all__ = [
+    "REQUIRED_COLUMNS",
     "GridConfig",
     "IcpConfig",
     "IcpResult",
+    "ImportConfig",
+    "Manifest",
     "PointCloud",
     "ScanError",
+    "ScannerConfig",
     "WorldGrid",
     "align",
     "crop",
     "grid_points",
+    "import_scans",
     "net_volume_m3",
+    "plan",
+    "read_manifest",
     "read_points",
+    "render_store",
+    "scan_metadata",
+    "summary",
     "write_points",
 ]

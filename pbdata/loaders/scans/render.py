@@ -1,0 +1,267 @@
+"""A simulated terrestrial scanner: stored records into scan files and a manifest (``pbdata render-scans``).
+
+Each record's pre- and post-action crops (MiniSlope or MPM, any pbdata store) are the surfaces:
+the crop samples, bilinear between them, in the record's world frame (``action_to_world``); an
+invalid sample is a hole that rays pass through. A scanner stands ``sensor_back_m`` behind the
+entry, ``sensor_height_m`` above the crop's median height (MiniSlope's sensing pose, App. A.1),
+and casts rays on a regular azimuth x elevation grid (``angular_step_deg``) over the angles the
+surface subtends. Each ray is marched against the height field in ``march_step_m`` steps and the
+first crossing refined by bisection, so the nearest surface occludes what lies behind it. Then,
+from the scan's own ``np.random.default_rng([seed, record, 0 | 1])``:
+
+- range noise: Gaussian along the ray, ``range_noise_m``;
+- dropout: each return lost with probability ``dropout`` (dark or wet spots, grazing returns);
+- registration error: the whole scan moved by a rigid error, Gaussian translation
+  ``registration_error_m`` per axis and yaw ``registration_yaw_deg`` about the scanner, as when a
+  scan is registered to the site by targets a few cm off.
+
+The files are PLY (binary), LAS, LAZ, E57, XYZ or CSV, cycling over ``formats`` record by record,
+in a site frame: world x, y plus ``SITE_OFFSET_M`` (z unchanged), which exercises the loader's
+origin handling. The manifest carries the logged bucket volume (the store's V where measured),
+entries and headings in the site frame, an acquisition date shared by ``SEGMENTS_PER_DATE``
+consecutive segments, the store's failure reason for invalid records, and extra columns
+(``source_record``, ``source_store``, ``scanner``). Everything is deterministic in ``seed``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import datetime
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+from numba import njit
+
+from pbdata.loaders.scans.errors import ScanError
+from pbdata.loaders.scans.formats import write_points
+from pbdata.loaders.scans.grid import DEFAULT_GRID
+from pbdata.loaders.scans.manifest import MANIFEST, REQUIRED_COLUMNS
+from pbdata.schema import CropGrid
+
+SITE_OFFSET_M = (1000.0, 2000.0)
+"""World (0, 0) of every segment in the rendered site frame [m]."""
+SEGMENTS_PER_DATE = 4
+"""Consecutive segments that share one acquisition date."""
+FIRST_DATE = datetime.date(2024, 6, 3)
+FORMATS = ("las", "ply", "e57", "laz", "xyz", "csv")
+
+
+@dataclasses.dataclass(frozen=True)
+class ScannerConfig:
+    """The simulated scanner (module docstring)."""
+
+    sensor_back_m: float = 3.0
+    """Scanner distance behind the entry along -heading [m]."""
+    sensor_height_m: float = 3.0
+    """Scanner height above the crop's median height [m]."""
+    angular_step_deg: float = 0.3
+    """Azimuth and elevation step between rays [deg]."""
+    march_step_m: float = 0.05
+    """Ray-march step before bisection [m]."""
+    max_range_m: float = 40.0
+    """Longest range returned [m]."""
+    range_noise_m: float = 0.005
+    """Standard deviation of the range noise [m]."""
+    dropout: float = 0.05
+    """Probability that a return is lost [-]."""
+    registration_error_m: float = 0.02
+    """Standard deviation of the scan's registration error per axis [m]."""
+    registration_yaw_deg: float = 0.05
+    """Standard deviation of the scan's registration yaw error [deg]."""
+
+    def __post_init__(self) -> None:
+        for name in ("angular_step_deg", "march_step_m", "max_range_m", "sensor_height_m"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("sensor_back_m", "range_noise_m", "registration_error_m", "registration_yaw_deg"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")
+
+
+@dataclasses.dataclass
+class HeightField:
+    """Heights on a regular grid of world points: sample (i, j) at ``origin + i * e0 + j * e1``."""
+
+    height_m: np.ndarray
+    """(n0, n1) float64 [m], NaN for holes."""
+    origin_m: np.ndarray
+    """(2,) world x, y of sample (0, 0) [m]."""
+    e0_m: np.ndarray
+    """(2,) world step of index i [m]."""
+    e1_m: np.ndarray
+    """(2,) world step of index j [m]."""
+
+    def points(self) -> np.ndarray:
+        """(n0 * n1, 3) world points of the samples (NaN heights included)."""
+        i, j = np.meshgrid(np.arange(self.height_m.shape[0]), np.arange(self.height_m.shape[1]), indexing="ij")
+        xy = self.origin_m + i.reshape(-1, 1) * self.e0_m + j.reshape(-1, 1) * self.e1_m
+        return np.concatenate([xy, self.height_m.reshape(-1, 1)], axis=1)
+
+
+def crop_field(height_m: np.ndarray, transform: np.ndarray, grid: CropGrid = DEFAULT_GRID) -> HeightField:
+    """A crop (A, L) [m] with its action-to-world transform (x_m, y_m, heading_rad) as a world height field."""
+    x, y, h = (float(v) for v in transform)
+    u_hat, v_hat = np.array([math.cos(h), math.sin(h)]), np.array([-math.sin(h), math.cos(h)])
+    origin = np.array([x, y]) + grid.u0_m * u_hat + grid.v0_m * v_hat
+    return HeightField(np.asarray(height_m, np.float64), origin, grid.du_m * u_hat, grid.dv_m * v_hat)
+
+
+@njit(cache=True)
+def _height(h, inv, ox, oy, x, y):
+    """Bilinear height at world (x, y); NaN off the grid or next to a hole."""
+    fi = inv[0, 0] * (x - ox) + inv[0, 1] * (y - oy)
+    fj = inv[1, 0] * (x - ox) + inv[1, 1] * (y - oy)
+    n0, n1 = h.shape
+    if not (0.0 <= fi <= n0 - 1.0 and 0.0 <= fj <= n1 - 1.0):
+        return np.nan
+    i = min(int(fi), n0 - 2)
+    j = min(int(fj), n1 - 2)
+    ti = fi - i
+    tj = fj - j
+    a = h[i, j] * (1.0 - tj) + h[i, j + 1] * tj
+    b = h[i + 1, j] * (1.0 - tj) + h[i + 1, j + 1] * tj
+    return a * (1.0 - ti) + b * ti
+
+
+@njit(cache=True)
+def _cast(h, inv, ox, oy, sx, sy, sz, dirs, zmin, zmax, step, max_range, out_t):
+    """Range of each ray's first crossing of the height field into out_t (NaN: no hit)."""
+    for r in range(dirs.shape[0]):
+        dx, dy, dz = dirs[r, 0], dirs[r, 1], dirs[r, 2]
+        out_t[r] = np.nan
+        t = 0.0
+        if sz > zmax:
+            if dz >= 0.0:
+                continue
+            t = (sz - zmax) / -dz  # nothing lies above zmax
+        prev_f = np.nan
+        prev_t = t
+        while t <= max_range:
+            z = sz + t * dz
+            if z < zmin and dz <= 0.0:
+                break
+            f = z - _height(h, inv, ox, oy, sx + t * dx, sy + t * dy)
+            if f <= 0.0 and prev_f > 0.0:
+                lo, hi = prev_t, t
+                for _ in range(20):  # bisection to ~step / 1e6
+                    mid = 0.5 * (lo + hi)
+                    fm = sz + mid * dz - _height(h, inv, ox, oy, sx + mid * dx, sy + mid * dy)
+                    if fm > 0.0:
+                        lo = mid
+                    elif fm <= 0.0:
+                        hi = mid
+                    else:  # a hole inside the step: keep the crossing found
+                        break
+                out_t[r] = 0.5 * (lo + hi)
+                break
+            prev_f, prev_t = f, t
+            t += step
+
+
+def scan(field: HeightField, sensor_m: np.ndarray, cfg: ScannerConfig, rng: np.random.Generator) -> np.ndarray:
+    """(P, 3) world points a scanner at ``sensor_m`` (3,) returns from ``field`` (module docstring)."""
+    pts = field.points()
+    pts = pts[np.isfinite(pts[:, 2])]
+    if len(pts) == 0:
+        return np.zeros((0, 3))
+    rel = pts - sensor_m
+    az = np.arctan2(rel[:, 1], rel[:, 0])
+    az0 = float(np.arctan2(np.mean(np.sin(az)), np.mean(np.cos(az))))
+    daz = np.angle(np.exp(1j * (az - az0)))  # azimuth relative to the mean direction, in (-pi, pi]
+    el = np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1]))
+    step = math.radians(cfg.angular_step_deg)
+    az_grid = az0 + np.arange(daz.min() - step, daz.max() + step, step)
+    el_grid = np.arange(el.min() - step, min(el.max() + step, math.pi / 2), step)
+    a, e = np.meshgrid(az_grid, el_grid, indexing="ij")
+    dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1).reshape(-1, 3)  # (R, 3)
+    inv = np.linalg.inv(np.stack([field.e0_m, field.e1_m], axis=1))  # world (dx, dy) -> (di, dj)
+    t = np.empty(len(dirs))
+    hmin, hmax = float(np.nanmin(field.height_m)), float(np.nanmax(field.height_m))
+    _cast(np.ascontiguousarray(field.height_m), inv, float(field.origin_m[0]), float(field.origin_m[1]),
+          float(sensor_m[0]), float(sensor_m[1]), float(sensor_m[2]), dirs, hmin, hmax, cfg.march_step_m,
+          cfg.max_range_m, t)
+    hit = np.isfinite(t) & (rng.random(len(t)) >= cfg.dropout)
+    t = t[hit] + rng.normal(0.0, cfg.range_noise_m, int(hit.sum())) if cfg.range_noise_m else t[hit]
+    points = sensor_m + t[:, None] * dirs[hit]
+    yaw = math.radians(rng.normal(0.0, cfg.registration_yaw_deg)) if cfg.registration_yaw_deg else 0.0
+    shift = rng.normal(0.0, cfg.registration_error_m, 3) if cfg.registration_error_m else np.zeros(3)
+    c, s = math.cos(yaw), math.sin(yaw)
+    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return (points - sensor_m) @ rot.T + sensor_m + shift
+
+
+def sensor_pose(pre_height_m: np.ndarray, transform: np.ndarray, cfg: ScannerConfig) -> np.ndarray:
+    """(3,) scanner position behind the entry and above the crop's median height [m]."""
+    x, y, h = (float(v) for v in transform)
+    z = float(np.nanmedian(pre_height_m)) + cfg.sensor_height_m
+    return np.array([x - cfg.sensor_back_m * math.cos(h), y - cfg.sensor_back_m * math.sin(h), z])
+
+
+def render_store(store_path: str | Path, out: str | Path, seed: int = 0, cfg: ScannerConfig = ScannerConfig(),
+                 formats: tuple[str, ...] = ("las", "ply", "e57"), max_segments: int | None = None,
+                 overwrite: bool = False, progress: bool = True) -> Path:
+    """Render a store's records into ``out`` (scans/ + manifest.csv); return the manifest path."""
+    from tqdm import tqdm
+
+    from pbdata.store import Store
+
+    bad = [f for f in formats if f not in FORMATS]
+    if bad or not formats:
+        raise ScanError(f"--formats: unknown format {bad[0] if bad else '(none)'!r}; use some of {', '.join(FORMATS)}")
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise ScanError(f"{out}: exists and is not empty; pass --overwrite to replace it or choose another --out")
+        if not (out / MANIFEST).is_file():
+            raise ScanError(f"{out}: exists and holds no {MANIFEST}; refusing to replace it, choose another --out")
+        shutil.rmtree(out)
+    store = Store.open(store_path)
+    starts = store.episode_starts()
+    n_seg = store.n_episodes if max_segments is None else min(max_segments, store.n_episodes)
+    stop = int(starts[n_seg])
+    read = {k: store.read(k, slice(0, stop)) for k in ("episode_id", "scoop_index", "pre_height_m", "post_height_m",
+                                                        "action_to_world", "outcome", "outcome_measured", "valid",
+                                                        "failure_reason")}
+    grid = store.grid
+    episodes = list(dict.fromkeys(int(e) for e in read["episode_id"]))
+    rows = []
+    offset = np.array([*SITE_OFFSET_M, 0.0])
+    for r in tqdm(range(stop), desc="render-scans", unit="scoop", disable=not progress, leave=False):
+        eid, t = int(read["episode_id"][r]), int(read["scoop_index"][r])
+        seg = episodes.index(eid)
+        fmt = formats[r % len(formats)]
+        transform = read["action_to_world"][r]
+        paths = {}
+        pre = read["pre_height_m"][r]
+        for k, which in enumerate(("pre", "post")):
+            crop = read[f"{which}_height_m"][r]
+            if not np.isfinite(crop).any() or not np.isfinite(pre).any():
+                paths[which] = ""  # nothing to scan: the import reports the scan as missing
+                continue
+            rng = np.random.default_rng([seed, r, k])
+            points = scan(crop_field(crop, transform, grid), sensor_pose(pre, transform, cfg), cfg, rng)
+            rel = Path("scans") / f"seg{eid:04d}" / f"s{t:03d}_{which}.{fmt}"
+            write_points(out / rel, points + offset, units="m")
+            paths[which] = rel.as_posix()
+        v_ok = bool(read["outcome_measured"][r][0]) and np.isfinite(read["outcome"][r][0])
+        rows.append({
+            "segment_id": f"seg{eid:04d}", "scoop_index": t, "pre_scan": paths["pre"], "post_scan": paths["post"],
+            "bucket_volume_m3": f"{float(read['outcome'][r][0]):.6g}" if v_ok else "",
+            "acquisition_date": (FIRST_DATE + datetime.timedelta(days=seg // SEGMENTS_PER_DATE)).isoformat(),
+            "entry_x_m": f"{transform[0] + offset[0]:.4f}", "entry_y_m": f"{transform[1] + offset[1]:.4f}",
+            "heading_rad": f"{transform[2]:.6f}",
+            "failure_reason": "" if read["valid"][r] else read["failure_reason"][r] or "invalid_in_source",
+            "source_record": r, "source_store": store.content_hash[:16], "scanner": "simulated",
+        })
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / MANIFEST, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=[*REQUIRED_COLUMNS, "failure_reason", "source_record", "source_store",
+                                          "scanner"])
+        w.writeheader()
+        w.writerows(rows)
+    return out / MANIFEST
