@@ -9,7 +9,7 @@ import sys
 
 import pbbench
 
-PERF_TARGETS = ("minislope", "train", "mpm")
+PERF_TARGETS = ("minislope", "train", "mpm", "scans")
 SCALES = ("smoke", "paper", "large")
 
 
@@ -24,6 +24,8 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--jobs", type=_positive, default=1,
                      help="processes that train and evaluate independent (group, seed) tasks in parallel")
     run.add_argument("--mpm-store", metavar="PATH", help="Newton/MPM store of table4/7/8/9 (default data/mpm.zarr at paper scale)")
+    run.add_argument("--data", metavar="STORE",
+                     help="table5 only: a scan store made by `pbdata import-scans` (default: simulated scans, built under runs/)")
     run.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
     perf = sub.add_parser("perf", help="measure throughput; ratios are to ceilings measured in the same run")
@@ -52,11 +54,14 @@ def _run(args: argparse.Namespace) -> int:
     if args.name not in tables.NAMES:
         print(f"pbbench: error: unknown table {args.name!r}; valid: {', '.join(tables.NAMES)}", file=sys.stderr)
         return 2
+    if args.data is not None and args.name != "table5":
+        print(f"pbbench: error: --data applies to `pbbench run table5` only; drop it for {args.name}", file=sys.stderr)
+        return 2
     check_device(args.device)  # before any data, checkpoint or leaderboard is written
     command = "pbbench " + " ".join(args.argv)  # the exact command, for provenance
     for path in tables.run(args.name, scale=args.scale, seeds=args.seeds, device=args.device,
                            progress=not args.no_progress, command=command, jobs=args.jobs,
-                           mpm_store=args.mpm_store):
+                           mpm_store=args.mpm_store, real_data=args.data):
         print(path)
     return 0
 
@@ -80,6 +85,10 @@ def _perf(args: argparse.Namespace) -> int:
         from pbdata.generators.mpm import measure
 
         result = measure(args.mpm_scale or "smoke", scoops=args.scoops or 1)
+    elif args.target == "scans":
+        from pbdata.loaders.scans.perf import measure
+
+        result = measure(seconds=args.seconds)
     else:
         from pbbench.models.perf import measure_train_speed
 

@@ -50,6 +50,8 @@ class RunContext:
     """Override of the training epoch scale (default: 1 at paper scale, 0.06 at smoke)."""
     mpm_path: Path | None = None
     """The Newton/MPM store of the MPM tables (default: ``mpm_default_path``)."""
+    real_path: Path | None = None
+    """The scan-data store of table5 (`pbdata import-scans`); None: the simulated-scanner set."""
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
@@ -103,6 +105,51 @@ class RunContext:
             require_store(store, "mpm/", "table4, table7, table8 and table9")
             self._stores["mpm"] = store
         return self._stores["mpm"]
+
+    REAL_SEGMENTS = {"smoke": 6, "paper": 60, "large": 600}
+    """Segments of the simulated-scanner set per scale (paper: 60 segments, split 32 / 8 / 20 as in App. D)."""
+
+    def real_store(self) -> Store:
+        """table5's store: ``real_path`` if given (a `pbdata import-scans` store), else the simulated-scanner
+        set: the first ``REAL_SEGMENTS`` sequential MiniSlope episodes rendered by `pbdata render-scans`
+        (seed ``data_seed``) and imported, under ``runs/data/<scale>/`` (built once, then reused)."""
+        if "real" not in self._stores:
+            if self.real_path is not None:
+                path = Path(self.real_path)
+                if not path.exists():
+                    raise PbdataError(f"--data {path}: no such store; make one with `pbdata import-scans SCANS_DIR "
+                                      f"--out {path}` (docs/scans.md)")
+                store = Store.open(path)
+                require_store(store, "scans", "table5")
+            else:
+                from pbdata.loaders.scans import importer, render
+
+                base = self.root / "data" / self.scale / f"scans-seed{self.data_seed}"
+                path = base.with_suffix(".zarr")
+                try:
+                    store = Store.open(path)
+                    complete = store.complete is True
+                except PbdataError:
+                    store, complete = None, False
+                if not complete:
+                    seq = self.store("sequential")
+                    if not (base / render.MANIFEST).is_file():
+                        render.render_store(seq.path, base, seed=self.data_seed, max_segments=self.REAL_SEGMENTS[self.scale],
+                                            overwrite=base.exists(), progress=self.progress)
+                    store = importer.import_scans(base, path, mode="resume" if path.exists() else "create",
+                                                  progress=self.progress)
+                require_store(store, "scans", "table5")
+            self._stores["real"] = store
+        return self._stores["real"]
+
+    def real_description(self) -> str:
+        """What table5's data are, in words, for its leaderboard title."""
+        store = self.real_store()
+        if self.real_path is not None:
+            return f"the scan store {Path(self.real_path).name} (`pbdata import-scans`, hash {store.content_hash[:16]})"
+        return (f"SIMULATED scans, not field data: {self.REAL_SEGMENTS[self.scale]} MiniSlope sequential episodes "
+                f"rendered by `pbdata render-scans` (range noise, dropout, occlusion, registration error) and "
+                f"imported (hash {store.content_hash[:16]})")
 
     def records(self, panel: str, split: str, targets_only: bool = True) -> np.ndarray:
         """Record numbers of ``split``; for matched panels only the group targets."""

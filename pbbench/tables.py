@@ -17,6 +17,7 @@ from pbbench import leaderboard as lb
 from pbbench.context import RunContext
 from pbbench.mpm_tables import MPM_TABLES
 from pbbench.protocols import decision, onestep, rollout
+from pbbench.real_tables import REAL_TABLES
 
 MODEL_LABELS = {"local": "Local", "convgru": "ConvGRU", "transformer": "History Transformer",
                 "pilebelief": "PileBelief"}
@@ -361,7 +362,8 @@ TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {
     "table1": table1, "table2": table2, "table3": table3, "table6": table6,
     "fig-rollout": fig_rollout, "fig-decision": fig_decision, "fig-persistence": fig_persistence}
 MINISLOPE_NAMES = tuple(TABLES)
-TABLES.update(MPM_TABLES)  # table4, table7, table8, table9 (Newton/MPM, issue 7)
+TABLES.update(MPM_TABLES)  # table4, table7, table8, table9 (Newton/MPM)
+TABLES.update(REAL_TABLES)  # table5 (scan data: --data STORE, else simulated scans)
 FIGURES = ("fig-ambiguity", "fig-terrain")
 NAMES = tuple(TABLES) + FIGURES + ("signal", "claims", "all")
 SIGNAL_PANELS = ("ablation", "tiles", "decision", "revisit")
@@ -443,19 +445,19 @@ def _parallel(names: Sequence[str], ctx: RunContext, jobs: int) -> dict:
 
 def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str = "cpu", progress: bool = True,
         command: str | None = None, root: Path | None = None, jobs: int = 1,
-        mpm_store: Path | None = None) -> list[Path]:
+        mpm_store: Path | None = None, real_data: Path | None = None) -> list[Path]:
     """Run one table (or ``all``) and write its leaderboard; return the written paths.
 
     jobs > 1 trains and evaluates the (group, seed) tasks of ``JOB_GROUPS`` in that many
     processes first; the tables are then assembled from the caches, and their provenance
     gives the workers' wall times and the whole invocation's.
     """
-    # `all` is the MiniSlope set (issue 5); the MPM tables need the GPU collection and run by name
+    # `all` is the MiniSlope set; the MPM tables need the GPU collection and table5 scan data: they run by name
     names: Sequence[str] = ("signal",) + MINISLOPE_NAMES + FIGURES + ("claims",) if name == "all" else (name,)
     n_seeds = seeds if seeds is not None else (PAPER_SEEDS if scale == "paper" else 1)
     kw = {"root": root} if root is not None else {}
     ctx = RunContext(scale=scale, seeds=tuple(range(n_seeds)), device=device, progress=progress, mpm_path=mpm_store,
-                     **kw)
+                     real_path=real_data, **kw)
     commit = lb.git_commit()  # the code that does the work, not whatever HEAD is when it ends
     t_start = time.time()
     workers = _parallel(names, ctx, jobs) if jobs > 1 else None
@@ -477,8 +479,9 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
                              meta["datasets"], meta.get("config", {"train": ctx.train_config(0).to_dict(), "scale": scale}),
                              ctx.seeds, device, time.time() - t0, scale, title=meta["title"], commit=commit)
         prov["invocation_wall_time_s"] = round(time.time() - t_start, 2)
-        if "mpm_collection" in meta:
-            prov["mpm_collection"] = meta["mpm_collection"]
+        for extra in ("mpm_collection", "real_data"):
+            if extra in meta:
+                prov[extra] = meta[extra]
         if workers is not None:
             prov["jobs"] = jobs
             prov["worker_wall_time_s"] = {k: v for k, v in workers.items() if n in JOB_GROUPS[k.split("/")[0]][0]}
