@@ -46,8 +46,9 @@ class IcpConfig:
     """Most iterations per pass (two passes) [-]."""
     max_correspondence_m: float = 0.3
     """Pairs farther apart are not matched [m]."""
-    tolerance_m: float = 1e-5
-    """Stop once an iteration moves the points by less than this [m]."""
+    tolerance_m: float = 1e-4
+    """Stop once an iteration moves the points by less than this [m], or the residual falls by less than
+    1 % of it."""
     max_correction_m: float = 0.5
     """A larger correction is rejected as a failed alignment (the post-scan is kept as registered) [m]."""
     min_pairs: int = 200
@@ -143,9 +144,11 @@ def _pass(src: np.ndarray, dst: np.ndarray, normals: np.ndarray, cfg: IcpConfig)
         if pairs < cfg.min_pairs:
             return np.eye(4), before, np.nan, pairs
         r = np.einsum("mi,mi->m", p[ok] - dst[j[ok]], normals[j[ok]])
-        after = float(np.sqrt(np.mean(r * r)))
+        previous, after = after, float(np.sqrt(np.mean(r * r)))
         if it == 0:
             before = after
+        elif previous - after < cfg.tolerance_m * 1e-2:  # the residual no longer falls: converged
+            break
         step = _step(p[ok], dst[j[ok]], normals[j[ok]])
         transform = step @ transform
         moved = float(np.abs(apply(step, p[ok]) - p[ok]).max())
