@@ -90,7 +90,10 @@ def _scan_parsers(sub) -> None:
         description="Write what a terrestrial scanner would see of each record's pre and post crops (range noise, "
                     "dropout, occlusion, registration error) as PLY/LAS/E57/... with a manifest.csv that "
                     "`pbdata import-scans` reads (docs/scans.md).")
-    ren.add_argument("store", help="path of a pbdata zarr store (MiniSlope, MPM or any other)")
+    ren.add_argument("store", nargs="?", help="path of a pbdata zarr store (MiniSlope, MPM or any other)")
+    ren.add_argument("--minislope-worlds", type=_positive, default=None, metavar="N",
+                     help="instead of a store: simulate N fresh MiniSlope worlds and scan the whole pile round each entry")
+    ren.add_argument("--scoops", type=_positive, default=5, help="with --minislope-worlds: scoops per world (default 5)")
     ren.add_argument("--out", required=True, help="folder to write manifest.csv and scans/ into")
     ren.add_argument("--seed", type=_non_negative, default=0, help="seed of noise, dropout and registration errors")
     ren.add_argument("--formats", default="las,ply,e57",
@@ -267,9 +270,17 @@ def _run_scans(args: argparse.Namespace) -> int:
         except ValueError as e:
             raise scans.ScanError(f"render-scans: {e}") from None
         formats = tuple(f.strip().lower() for f in args.formats.split(",") if f.strip())
-        manifest = scans.render_store(args.store, args.out, seed=args.seed, cfg=cfg, formats=formats,
-                                      max_segments=args.max_segments, overwrite=args.overwrite,
-                                      progress=not args.no_progress)
+        if (args.store is None) == (args.minislope_worlds is None):
+            raise scans.ScanError("render-scans: give a STORE or --minislope-worlds N (one of them)")
+        if args.store is None:
+            from pbdata.loaders.scans.render import render_worlds
+
+            manifest = render_worlds(args.out, segments=args.minislope_worlds, scoops=args.scoops, seed=args.seed,
+                                     cfg=cfg, formats=formats, overwrite=args.overwrite, progress=not args.no_progress)
+        else:
+            manifest = scans.render_store(args.store, args.out, seed=args.seed, cfg=cfg, formats=formats,
+                                          max_segments=args.max_segments, overwrite=args.overwrite,
+                                          progress=not args.no_progress)
         print(f"{manifest}: {sum(1 for _ in open(manifest)) - 1} scoops; import with "
               f"`pbdata import-scans {manifest.parent} --out STORE`")
         return 0

@@ -21,6 +21,11 @@ origin handling. The manifest carries the logged bucket volume (the store's V wh
 entries and headings in the site frame, an acquisition date shared by ``SEGMENTS_PER_DATE``
 consecutive segments, the store's failure reason for invalid records, and extra columns
 (``source_record``, ``source_store``, ``scanner``). Everything is deterministic in ``seed``.
+
+``render_worlds`` scans fresh MiniSlope worlds instead (``pbdata render-scans --minislope-worlds N``):
+each segment is a world with nearby scoops simulated by MiniSlope, and each scan sees the whole
+surface within ``view_radius_m`` of the entry, so occlusion comes from the full pile and the ground
+outside the crop is there for ICP; the bucket log is MiniSlope's measured V.
 """
 
 from __future__ import annotations
@@ -210,16 +215,7 @@ def render_store(store_path: str | Path, out: str | Path, seed: int = 0, cfg: Sc
 
     from pbdata.store import Store
 
-    bad = [f for f in formats if f not in FORMATS]
-    if bad or not formats:
-        raise ScanError(f"--formats: unknown format {bad[0] if bad else '(none)'!r}; use some of {', '.join(FORMATS)}")
-    out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        if not overwrite:
-            raise ScanError(f"{out}: exists and is not empty; pass --overwrite to replace it or choose another --out")
-        if not (out / MANIFEST).is_file():
-            raise ScanError(f"{out}: exists and holds no {MANIFEST}; refusing to replace it, choose another --out")
-        shutil.rmtree(out)
+    out = _prepare(out, formats, overwrite)
     store = Store.open(store_path)
     starts = store.episode_starts()
     n_seg = store.n_episodes if max_segments is None else min(max_segments, store.n_episodes)
@@ -258,10 +254,86 @@ def render_store(store_path: str | Path, out: str | Path, seed: int = 0, cfg: Sc
             "failure_reason": "" if read["valid"][r] else read["failure_reason"][r] or "invalid_in_source",
             "source_record": r, "source_store": store.content_hash[:16], "scanner": "simulated",
         })
+    return _write_manifest(out, rows)
+
+
+def _prepare(out: str | Path, formats: tuple[str, ...], overwrite: bool) -> Path:
+    """Check the formats and the output folder (an earlier render is replaced only with ``overwrite``)."""
+    bad = [f for f in formats if f not in FORMATS]
+    if bad or not formats:
+        raise ScanError(f"--formats: unknown format {bad[0] if bad else '(none)'!r}; use some of {', '.join(FORMATS)}")
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise ScanError(f"{out}: exists and is not empty; pass --overwrite to replace it or choose another --out")
+        if not (out / MANIFEST).is_file():
+            raise ScanError(f"{out}: exists and holds no {MANIFEST}; refusing to replace it, choose another --out")
+        shutil.rmtree(out)
+    return out
+
+
+def _write_manifest(out: Path, rows: list[dict]) -> Path:
     out.mkdir(parents=True, exist_ok=True)
+    extra = [k for k in rows[0] if k not in REQUIRED_COLUMNS] if rows else []
     with open(out / MANIFEST, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=[*REQUIRED_COLUMNS, "failure_reason", "source_record", "source_store",
-                                          "scanner"])
+        w = csv.DictWriter(f, fieldnames=[*REQUIRED_COLUMNS, *extra])
         w.writeheader()
         w.writerows(rows)
     return out / MANIFEST
+
+
+def world_field(height_m: np.ndarray, cell_m: float) -> HeightField:
+    """A MiniSlope world map (N, N) [row = y, col = x] with cell-centred heights as a height field."""
+    return HeightField(np.asarray(height_m, np.float64), np.array([cell_m / 2, cell_m / 2]), np.array([0.0, cell_m]),
+                       np.array([cell_m, 0.0]))
+
+
+def render_worlds(out: str | Path, segments: int = 2, scoops: int = 5, seed: int = 0,
+                  cfg: ScannerConfig = ScannerConfig(), formats: tuple[str, ...] = ("las", "ply", "e57"),
+                  view_radius_m: float = 8.0, overwrite: bool = False, progress: bool = True) -> Path:
+    """Simulate fresh MiniSlope worlds (``segments`` of ``scoops`` nearby scoops each) and scan the whole
+    surface within ``view_radius_m`` of each entry before and after its scoop; return the manifest path.
+
+    Unlike ``render_store`` the scanner sees the world beyond the crop (faces, deposits, the ground
+    ICP holds on to), and occlusion comes from the full pile. The bucket log is MiniSlope's measured V."""
+    from tqdm import tqdm
+
+    from pbdata.generators.minislope import MiniSlopeConfig, make_world, sample_action, scoop
+
+    out = _prepare(out, formats, overwrite)
+    ms = MiniSlopeConfig()
+    cell, n = ms.world.cell_size_m, ms.world.cell_count
+    centres = (np.arange(n) + 0.5) * cell
+    offset = np.array([*SITE_OFFSET_M, 0.0])
+    rows = []
+    bar = tqdm(total=segments * scoops, desc="render-scans", unit="scoop", disable=not progress, leave=False)
+    for s in range(segments):
+        rng = np.random.default_rng([seed, 1, s])
+        world, near = make_world(ms, rng), None
+        for t in range(1, scoops + 1):
+            action = sample_action(world, ms, rng, near_xy_m=near)
+            near = near or (action.entry_x_m, action.entry_y_m)
+            pre = world.height_m.copy()
+            result = scoop(world, action, ms, rng)
+            ex, ey, h = action.entry_x_m, action.entry_y_m, action.heading_rad
+            seen = np.hypot(centres[None, :] - ex, centres[:, None] - ey) <= view_radius_m  # (N, N)
+            sx, sy = ex - cfg.sensor_back_m * math.cos(h), ey - cfg.sensor_back_m * math.sin(h)
+            r, c = (int(np.clip(v / cell, 0, n - 1)) for v in (sy, sx))
+            sensor = np.array([sx, sy, pre[r, c] + cfg.sensor_height_m])
+            fmt, paths = formats[(s * scoops + t) % len(formats)], {}
+            for k, (which, heights) in enumerate((("pre", pre), ("post", world.height_m))):
+                field = world_field(np.where(seen, heights, np.nan), cell)
+                points = scan(field, sensor, cfg, np.random.default_rng([seed, 2, s, t, k]))
+                rel = Path("scans") / f"world{s:03d}" / f"s{t:03d}_{which}.{fmt}"
+                write_points(out / rel, points + offset, units="m")
+                paths[which] = rel.as_posix()
+            rows.append({
+                "segment_id": f"world{s:03d}", "scoop_index": t, "pre_scan": paths["pre"], "post_scan": paths["post"],
+                "bucket_volume_m3": f"{result.bucket_volume_m3:.6g}",
+                "acquisition_date": (FIRST_DATE + datetime.timedelta(days=s // SEGMENTS_PER_DATE)).isoformat(),
+                "entry_x_m": f"{ex + offset[0]:.4f}", "entry_y_m": f"{ey + offset[1]:.4f}", "heading_rad": f"{h:.6f}",
+                "scanner": "simulated", "world_seed": seed,
+            })
+            bar.update()
+    bar.close()
+    return _write_manifest(out, rows)

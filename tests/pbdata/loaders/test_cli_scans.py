@@ -163,3 +163,19 @@ def test_render_then_import_round_trip(pbdata, tmp_path):
     assert r2.returncode == 0 and _digest(site) == _digest(tmp_path / "again")  # deterministic by seed
     r3 = pbdata("render-scans", str(src.path), "--out", str(site), "--no-progress")
     assert r3.returncode == 1 and "pass --overwrite" in r3.stderr
+
+
+def test_render_minislope_worlds_then_import(pbdata, tmp_path):
+    """--minislope-worlds scans a simulated pile round each entry; the import sees the cut and MiniSlope's V."""
+    site = tmp_path / "worlds"
+    r = pbdata("render-scans", "--minislope-worlds", "1", "--scoops", "1", "--out", str(site), "--no-progress",
+               "--angular-step-deg", "0.6", "--formats", "laz")
+    assert r.returncode == 0, r.stderr
+    r = pbdata("import-scans", str(site), "--out", str(tmp_path / "w.zarr"), "--no-progress", "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    store = Store.open(tmp_path / "w.zarr")
+    assert store.read("valid").all() and store.read("pre_valid").mean() > 0.8
+    cut = np.nansum(store.read("pre_height_m") - store.read("post_height_m")) * GRID.du_m * GRID.dv_m
+    v = float(store.read("outcome")[0, 0])
+    assert v > 0.2 and 0.3 * v < cut < 3 * v  # the scans see material leave; V and the cut differ by swell, spill
+    assert pbdata("render-scans", "--out", str(tmp_path / "x")).returncode == 1  # neither a store nor worlds
