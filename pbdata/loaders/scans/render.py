@@ -175,16 +175,23 @@ def scan(field: HeightField, sensor_m: np.ndarray, cfg: ScannerConfig, rng: np.r
     if len(pts) == 0:
         return np.zeros((0, 3))
     rel = pts - sensor_m
-    az = np.arctan2(rel[:, 1], rel[:, 0])
-    az0 = float(np.arctan2(np.mean(np.sin(az)), np.mean(np.cos(az))))
-    daz = np.angle(np.exp(1j * (az - az0)))  # azimuth relative to the mean direction, in (-pi, pi]
-    el = np.arctan2(rel[:, 2], np.hypot(rel[:, 0], rel[:, 1]))
+    # angles through the C library's scalar functions: numpy's float64 sin, cos and arctan2 run
+    # CPU-specific vector kernels (AVX2 vs AVX-512) whose last bits differ, and a ray moved by an
+    # ulp changes the scan and the imported store's hash
+    az = np.array([math.atan2(y, x) for x, y in rel[:, :2]])
+    az0 = math.atan2(float(np.mean([math.sin(v) for v in az])), float(np.mean([math.cos(v) for v in az])))
+    daz = np.remainder(az - az0 + math.pi, 2.0 * math.pi) - math.pi  # azimuth from the mean direction, in [-pi, pi)
+    el = np.array([math.atan2(z, math.hypot(x, y)) for x, y, z in rel])
     step = math.radians(cfg.angular_step_deg)
     az_grid = az0 + np.arange(daz.min() - step, daz.max() + step, step)
     el_grid = np.arange(el.min() - step, min(el.max() + step, math.pi / 2), step)
-    a, e = np.meshgrid(az_grid, el_grid, indexing="ij")
-    dirs = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1).reshape(-1, 3)  # (R, 3)
-    inv = np.linalg.inv(np.stack([field.e0_m, field.e1_m], axis=1))  # world (dx, dy) -> (di, dj)
+    ca, sa = (np.array([f(v) for v in az_grid]) for f in (math.cos, math.sin))
+    ce, se = (np.array([f(v) for v in el_grid]) for f in (math.cos, math.sin))
+    dirs = np.stack(np.broadcast_arrays(ce[None, :] * ca[:, None], ce[None, :] * sa[:, None], se[None, :]),
+                    axis=-1).reshape(-1, 3)  # (R, 3), azimuth-major
+    (a, b), (c, d) = field.e0_m, field.e1_m  # world (dx, dy) = di e0 + dj e1: invert the 2 x 2 by hand (no LAPACK)
+    det = a * d - c * b
+    inv = np.array([[d / det, -c / det], [-b / det, a / det]])
     t = np.empty(len(dirs))
     hmin, hmax = float(np.nanmin(field.height_m)), float(np.nanmax(field.height_m))
     _cast(np.ascontiguousarray(field.height_m), inv, float(field.origin_m[0]), float(field.origin_m[1]),
@@ -196,8 +203,8 @@ def scan(field: HeightField, sensor_m: np.ndarray, cfg: ScannerConfig, rng: np.r
     yaw = math.radians(rng.normal(0.0, cfg.registration_yaw_deg)) if cfg.registration_yaw_deg else 0.0
     shift = rng.normal(0.0, cfg.registration_error_m, 3) if cfg.registration_error_m else np.zeros(3)
     c, s = math.cos(yaw), math.sin(yaw)
-    rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return (points - sensor_m) @ rot.T + sensor_m + shift
+    d = points - sensor_m  # the yaw about the scanner written out: a BLAS matmul's rounding depends on the CPU
+    return np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1], d[:, 2]], axis=1) + sensor_m + shift
 
 
 def sensor_pose(pre_height_m: np.ndarray, transform: np.ndarray, cfg: ScannerConfig) -> np.ndarray:
