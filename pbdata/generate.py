@@ -8,21 +8,36 @@ resumed store equals that of a store written in one go. A plan with ``unit_check
 also continues a unit killed part-way from its checkpoint; that unit then equals an
 uninterrupted one only as far as its generator's checkpoint restores (MPM: same pile and rng,
 cold solver warm starts; docs/mpm.md).
+
+``run(..., time_budget_s=S)`` stops cleanly before S seconds have passed: between commits
+it starts the next batch of units only when the slowest batch so far would still end in
+time, and a plan with ``unit_deadline`` hands the deadline to its units, which stop at a
+checkpoint of their own (``BudgetStop``) when their next piece of work would not end by
+then. What was committed stays; ``mode="resume"`` continues.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import logging
 import multiprocessing
 import os
 import shutil
+import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from pbdata.schema import Episode
 from pbdata.store import Store
+
+log = logging.getLogger("pbdata.generate")
+
+
+class BudgetStop(Exception):
+    """A unit stopped at one of its checkpoints because its next piece of work would not end
+    before the run's deadline (``run(time_budget_s=)``); resuming continues from there."""
 
 
 @dataclasses.dataclass
@@ -50,19 +65,32 @@ class Plan:
     else None."""
     unit_checkpoints: bool = False
     """make_unit(u, unit_dir) checkpoints a unit's partial work in unit_dir (``<out>.units/``) and
-    continues from it, so a kill loses less than a unit (long GPU units: one MPM segment)."""
+    continues from it, so a kill loses less than a unit (long GPU units: one MPM segment). Its
+    checkpoints are files or folders named ``<kind>-<unit>``; a committed unit's are deleted."""
+    unit_deadline: bool = False
+    """make_unit(u, ..., deadline=) also takes the run's deadline (``time.monotonic()`` seconds, None
+    without a budget) and raises ``BudgetStop`` at a checkpoint when its next piece of work would
+    not end by then (MPM: a batch of segments outlasts a 10-minute GPU call)."""
 
 
-def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True, workers: int | None = None) -> Store:
+def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True, workers: int | None = None,
+        time_budget_s: float | None = None) -> Store:
     """Write ``plan`` to ``out`` (mode: create | resume | overwrite); return the open store.
 
     ``workers`` processes (default: one per core, at most 8) build units in parallel while
     this process writes; units are committed in order, so the bytes written do not depend on
-    the worker count.
+    the worker count. ``time_budget_s``: stop cleanly before this many seconds from now (see
+    the module docstring); the store is then partial and ``mode="resume"`` continues it.
     """
+    if time_budget_s is not None and not time_budget_s > 0:
+        raise ValueError(f"time_budget_s must be > 0, got {time_budget_s}")
+    deadline = None if time_budget_s is None else time.monotonic() + time_budget_s
     workers = max(1, min(os.cpu_count() or 1, 8) if workers is None else workers)
     unit_dir = unit_dir_of(out) if plan.unit_checkpoints else None
-    make_unit = functools.partial(plan.make_unit, unit_dir=unit_dir) if unit_dir else plan.make_unit
+    kwargs: dict[str, Any] = {"unit_dir": unit_dir} if unit_dir else {}
+    if plan.unit_deadline and deadline is not None:
+        kwargs["deadline"] = deadline
+    make_unit = functools.partial(plan.make_unit, **kwargs) if kwargs else plan.make_unit
     # The pool is forked before the store's lock is taken, so no worker inherits the lock.
     pool = _pool(make_unit, workers) if workers > 1 and plan.unit_count > 1 else None
     try:
@@ -79,15 +107,27 @@ def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True
     done = store.units_done
     bar = _bar(plan.unit_count, done, plan.generator, progress)
     units = pool.imap(_make_unit, range(done, plan.unit_count)) if pool else map(make_unit, range(done, plan.unit_count))
+    batch_s: list[float] = []  # wall time of each commit batch of this run
     try:
         while done < plan.unit_count:
             stop = min(done + plan.batch_units, plan.unit_count)
-            episodes = [ep for _ in range(done, stop) for ep in next(units)]
+            if deadline is not None and batch_s and not plan.unit_deadline \
+                    and time.monotonic() + max(batch_s) > deadline:
+                log.info("time budget: stopping before unit %d of %d (the slowest batch took %.1f s)", done,
+                         plan.unit_count, max(batch_s))
+                break
+            t0 = time.monotonic()
+            try:
+                episodes = [ep for _ in range(done, stop) for ep in next(units)]
+            except BudgetStop as e:
+                log.info("time budget: unit %d stopped at a checkpoint (%s)", done, e)
+                break
             store.append(episodes, units_done=stop, made_on=made_on)
+            batch_s.append(time.monotonic() - t0)
             if unit_dir is not None:  # committed: their checkpoints are spent
                 for p in unit_dir.glob("*"):
                     if (unit := _unit_of(p)) is not None and unit < stop:
-                        p.unlink(missing_ok=True)
+                        shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
             bar.update(stop - done)
             done = stop
     finally:
@@ -107,7 +147,7 @@ def unit_dir_of(out: str | Path) -> Path:
 
 
 def _unit_of(path: Path) -> int | None:
-    """Unit number in a checkpoint's name (``<kind>-<unit>.<ext>``), or None."""
+    """Unit number in a checkpoint's name (file ``<kind>-<unit>.<ext>`` or folder ``<kind>-<unit>``), or None."""
     tail = path.stem.rsplit("-", 1)[-1]
     return int(tail) if tail.isdigit() else None
 

@@ -1,0 +1,72 @@
+"""Time-budgeted generation (``pbdata generate --time-budget``): stop cleanly before the budget
+runs out, at a commit or at a unit's own checkpoint, and continue with ``--resume`` (stand-in
+plans, no simulator; the MPM segment stopped by its budget: test_mpm_windows.py, slow)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from conftest import HIDDEN, make_episode
+
+from pbdata import generate
+
+
+def _sleepy_plan(unit_s: float, units: int = 6) -> generate.Plan:
+    def make_unit(u: int):
+        time.sleep(unit_s)
+        return [make_episode(np.random.default_rng(u), u, 2)]
+
+    return generate.Plan(generator="test/sleepy", config={"n": units}, unit_count=units, make_unit=make_unit,
+                         hidden_fields=HIDDEN, batch_units=1)
+
+
+def test_time_budget_stops_before_the_deadline_and_resume_completes(tmp_path):
+    """Commit units while the slowest so far still fits; stop in time; --resume gives the one-go store."""
+    out = tmp_path / "s.zarr"
+    t0 = time.monotonic()
+    store = generate.run(_sleepy_plan(0.3), out, progress=False, workers=1, time_budget_s=1.5)
+    assert time.monotonic() - t0 < 1.5
+    assert 1 <= store.units_done < 6 and store.complete is False
+    done = generate.run(_sleepy_plan(0.0), out, mode="resume", progress=False, workers=1)
+    whole = generate.run(_sleepy_plan(0.0), tmp_path / "whole.zarr", progress=False, workers=1)
+    assert done.complete and done.content_hash == whole.content_hash
+    with pytest.raises(ValueError, match="time_budget_s must be > 0, got 0"):
+        generate.run(_sleepy_plan(0.0), tmp_path / "x.zarr", progress=False, time_budget_s=0)
+
+
+def _stepping_plan(log: list, step_s: float) -> generate.Plan:
+    """Units of three steps that checkpoint into a folder ``unit-UUUU/`` and stop at the deadline."""
+
+    def make_unit(u: int, unit_dir=None, deadline=None):
+        folder = unit_dir / f"unit-{u:04d}"
+        folder.mkdir(parents=True, exist_ok=True)
+        for k in range(3):
+            mark = folder / f"step-{k}"
+            if mark.exists():
+                continue
+            if deadline is not None and time.monotonic() + step_s > deadline:
+                raise generate.BudgetStop(f"unit {u} before step {k}")
+            time.sleep(step_s)
+            log.append((u, k))
+            mark.write_text("done")
+        return [make_episode(np.random.default_rng(u), u, 2)]
+
+    return generate.Plan(generator="test/steps", config={"n": 3}, unit_count=3, make_unit=make_unit,
+                         hidden_fields=HIDDEN, batch_units=1, unit_checkpoints=True, unit_deadline=True)
+
+
+def test_a_unit_stops_at_its_own_checkpoint_and_resume_continues_it(tmp_path):
+    """A unit handed the deadline stops between its steps; resume runs only the steps left; a
+    committed unit's checkpoint folder is deleted."""
+    out = tmp_path / "s.zarr"
+    log: list = []
+    store = generate.run(_stepping_plan(log, 0.2), out, progress=False, workers=1, time_budget_s=1.0)
+    assert store.units_done == 1 and log[:3] == [(0, 0), (0, 1), (0, 2)] and len(log) < 9
+    folders = sorted(p.name for p in generate.unit_dir_of(out).iterdir())
+    assert folders == ["unit-0001"]  # unit 0 committed: its folder is spent
+    seen = len(log)
+    store = generate.run(_stepping_plan(log, 0.0), out, mode="resume", progress=False, workers=1)
+    assert store.complete and sorted(log[seen:] + log[:seen]) == [(u, k) for u in range(3) for k in range(3)]
+    assert not generate.unit_dir_of(out).exists()
