@@ -93,7 +93,10 @@ class RunContext:
         return REPO / "data" / "mpm.zarr" if self.scale == "paper" else self.root / "data" / self.scale / "mpm-seed0.zarr"
 
     def mpm_store(self) -> Store:
-        """The MPM store; never generated here (paper scale needs a GPU): a missing one is an error."""
+        """The MPM store; never generated here (paper scale needs a GPU): a missing one is an error.
+
+        A partial collection (a GPU window's, docs/mpm.md) is scored too; its tables go under
+        runs/, never to leaderboards/ (``tables.run``)."""
         if "mpm" not in self._stores:
             from pbdata.errors import StoreError
 
@@ -102,7 +105,7 @@ class RunContext:
                 raise StoreError(f"{path}: no MPM store; make one with `pbdata generate mpm --scale {self.scale} "
                                  f"--out {path}` (paper scale on a GPU, docs/mpm.md) or pass --mpm-store PATH")
             store = Store.open(path)
-            require_store(store, "mpm/", "table4, table7, table8 and table9")
+            require_store(store, "mpm/", "table4, table7, table8 and table9", whole=False)
             self._stores["mpm"] = store
         return self._stores["mpm"]
 

@@ -90,11 +90,14 @@ def _rows(errors: dict[int, pd.DataFrame], conditions, paper: dict, subset=None)
 
 def _meta(ctx: RunContext, title: str) -> dict:
     store = ctx.mpm_store()
+    if store.complete is False:
+        title += f" - PARTIAL collection ({store.units_done} of {store.planned_units} units), not a leaderboard"
     return {"datasets": {"mpm": store.content_hash}, "title": title,
             "config": {"train": mpm.MPM_TRAIN, "model": mpm.MPM_MODEL, "scale": ctx.scale,
                        "epoch_scale": ctx.train_config(0).epoch_scale},
             "mpm_collection": {"path": str(store.path), "generator": store.meta.get("generator"),
-                               "scale": store.config.get("scale"), "made_on": store.meta.get("made_on", [])}}
+                               "scale": store.config.get("scale"), "made_on": store.meta.get("made_on", []),
+                               "partial": store.partial_problem()}}
 
 
 def table4(ctx: RunContext) -> tuple[list[lb.Row], dict]:

@@ -486,6 +486,8 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
             prov["jobs"] = jobs
             prov["worker_wall_time_s"] = {k: v for k, v in workers.items() if n in JOB_GROUPS[k.split("/")[0]][0]}
         out_dir = None if root is None else Path(root) / scale
+        if meta.get("mpm_collection", {}).get("partial") and out_dir is None:
+            out_dir = lb.RUNS / scale  # a partial MPM collection is never a leaderboard
         paths.append(lb.write(n, rows, prov, scale, out_dir))
         if "figure" in meta:  # figures drawn from the leaderboard rows just written
             from pbbench import figures

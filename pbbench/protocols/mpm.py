@@ -118,7 +118,7 @@ def train_fold(store, train_records: np.ndarray, seed: int, device: str = "cpu",
     from pbbench.train import TensorData, TrainConfig, configure_torch, save_checkpoint, train_history, train_local
     from pbdata.dataset import TransitionView
 
-    require_store(store, "mpm/", "the MPM protocol")
+    require_store(store, "mpm/", "the MPM protocol", whole=False)  # a partial one scores under runs/ only
     cfg = TrainConfig(seed=seed, device=device, epoch_scale=epoch_scale, model_configs={"pilebelief": MPM_MODEL},
                       **MPM_TRAIN)
     configure_torch(cfg)
@@ -145,7 +145,7 @@ def target_errors(model, store, records: np.ndarray, window: str, device: str = 
     from pbbench.data import to_torch
     from pbdata.dataset import TransitionView
 
-    require_store(store, "mpm/", "the MPM protocol")
+    require_store(store, "mpm/", "the MPM protocol", whole=False)  # a partial one scores under runs/ only
     model.eval()
     view = TransitionView(store, records, window=window, k=K)
     rows = []

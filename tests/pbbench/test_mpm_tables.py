@@ -107,19 +107,31 @@ def test_a_store_of_another_generator_is_refused(tmp_path):
         mpm.target_errors(None, Store.open(path), np.arange(1), "recent")
 
 
-def test_a_partial_mpm_store_is_refused(tmp_path):
-    """An MPM store short of its planned segments is one line (partial, --resume), exit 1, nothing written."""
+def test_a_partial_mpm_store_is_scored_under_runs_never_in_leaderboards(tmp_path, monkeypatch):
+    """A partial MPM collection (a GPU window's) is scored at paper scale, but its table goes under
+    runs/paper/ marked partial, never to leaderboards/ (fold errors stubbed: no training)."""
+    import pandas as pd
+
+    from pbbench import leaderboard as lb
+    from pbbench import mpm_tables
+
     rng = np.random.default_rng(0)
-    path = tmp_path / "mpm.zarr"
+    path = tmp_path / "partial.zarr"
+    eps = [_episode(rng, 2 * k + j, g, src, wave) for k, g in enumerate(GROUPS)
+           for j, (src, wave) in enumerate((("mpm-10m-a", "initial"), ("mpm-15m", "added")))]
     with Store.create(path, generator="mpm/test", config={"scale": "test"}, hidden_fields=HIDDEN,
-                      planned_units=4) as s:
-        s.append([_episode(rng, 0, 1400, "mpm-10m-a", "initial")], units_done=1)
-    runs = tmp_path / "runs"
-    r = _pbbench("run", "table4", "--mpm-store", str(path), "--no-progress", runs=runs)
-    assert r.returncode == 1
-    (line,) = r.stderr.strip().splitlines()
-    assert "partial store: 6 records, 1 of 4 units" in line and "--resume" in line and "refusing to score" in line
-    assert not runs.exists()
+                      planned_units=8) as s:
+        s.append(eps, units_done=6)
+    errors = pd.DataFrame([{"condition": c, "material_group": g, "source": "mpm-10m-a", "scenario": "sequential",
+                            "scene_seed": 0, "collection": "initial", "height_mm": 1.0, "V_l": 2.0, "F_kn": 3.0}
+                           for c in mpm.CONDITIONS for g in GROUPS])
+    monkeypatch.setattr(mpm_tables, "fold_errors", lambda ctx: {0: errors})
+    monkeypatch.setattr(lb, "LEADERBOARDS", tmp_path / "leaderboards")
+    monkeypatch.setattr(lb, "RUNS", tmp_path / "runs")
+    (md,) = tables.run("table4", scale="paper", seeds=1, progress=False, mpm_store=path)
+    assert md == tmp_path / "runs" / "paper" / "table4.md"
+    assert "PARTIAL collection (6 of 8 units)" in md.read_text() and "partial store: 36 records" in md.read_text()
+    assert not (tmp_path / "leaderboards").exists()
 
 
 @pytest.fixture(scope="module")
