@@ -34,7 +34,11 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("--json", action="store_true", help="print the measurements as JSON")
     perf.add_argument("--mpm-scale", choices=SCALES, default=None,
                       help="mpm only: the scene preset whose first segment is timed (default smoke; paper needs a GPU)")
-    perf.add_argument("--scoops", type=_positive, default=None, help="mpm only: scoops timed after settling (default 1)")
+    perf.add_argument("--scoops", type=_positive, default=None,
+                      help="mpm only: scoops timed per scene after settling (default 1)")
+    perf.add_argument("--scenes", type=_positive, default=None,
+                      help="mpm only: segments simulated together in one Newton model, in lockstep (default 1; "
+                           "the scale's segments from the first on)")
     perf.add_argument("--device", default=None,
                       help="minislope only: also time the torch batched relaxation on this device (e.g. cuda)")
     return p
@@ -68,7 +72,7 @@ def _run(args: argparse.Namespace) -> int:
 
 def _perf(args: argparse.Namespace) -> int:
     for flag, value, target in (("--mpm-scale", args.mpm_scale, "mpm"), ("--scoops", args.scoops, "mpm"),
-                                ("--device", args.device, "minislope")):
+                                ("--scenes", args.scenes, "mpm"), ("--device", args.device, "minislope")):
         if value is not None and args.target != target:
             print(f"pbbench: error: {flag} applies to `pbbench perf {target}` only; drop it for {args.target}",
                   file=sys.stderr)
@@ -84,7 +88,7 @@ def _perf(args: argparse.Namespace) -> int:
     elif args.target == "mpm":
         from pbdata.generators.mpm import measure
 
-        result = measure(args.mpm_scale or "smoke", scoops=args.scoops or 1)
+        result = measure(args.mpm_scale or "smoke", scoops=args.scoops or 1, scenes=args.scenes or 1)
     elif args.target == "scans":
         from pbdata.loaders.scans.perf import measure
 

@@ -1,8 +1,9 @@
 """Warp kernels of the per-step measurements (imported only by sim.py, after warp is set up).
 
 They keep measurement on the simulation device: the per-step collider force is reduced into
-a preallocated (steps, 3) history, and box membership is evaluated in the bucket frame, so
-a step copies nothing to the host except where the controller needs a reading.
+a preallocated (steps, 3) history per scene, and box membership is evaluated in the bucket
+frame over one scene's particles, so a step copies nothing to the host except where the
+controller needs a reading.
 """
 
 from __future__ import annotations
@@ -23,6 +24,27 @@ def accumulate_collider_force(
     i = wp.tid()
     if collider_ids[i] == collider:
         wp.atomic_add(out, slot, impulses[i] * inv_dt)
+
+
+@wp.kernel
+def accumulate_collider_force_in_tile(
+    impulses: wp.array(dtype=wp.vec3),
+    positions: wp.array(dtype=wp.vec3),
+    collider_ids: wp.array(dtype=wp.int32),
+    collider: wp.int32,
+    lo: wp.vec2,
+    hi: wp.vec2,
+    inv_dt: float,
+    slot: wp.int32,
+    out: wp.array(dtype=wp.vec3),
+):
+    """As accumulate_collider_force, counting only the collider nodes whose (x, y) lies in the
+    tile [lo, hi): one scene's share of a collider that several scenes touch (the floor)."""
+    i = wp.tid()
+    if collider_ids[i] == collider:
+        p = positions[i]
+        if p[0] >= lo[0] and p[0] < hi[0] and p[1] >= lo[1] and p[1] < hi[1]:
+            wp.atomic_add(out, slot, impulses[i] * inv_dt)
 
 
 @wp.kernel

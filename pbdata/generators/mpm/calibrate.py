@@ -55,23 +55,24 @@ class _MuOverride(Material):
 
 def repose_angle(group: int, steepness: float = 1.6, height_m: float = 0.8, side_m: float = 3.0,
                  settle_max_s: float = 8.0, mu: float | None = None,
-                 ground_friction: float | None = None) -> dict:
+                 ground_friction: float | None = None, scale: str = "smoke") -> dict:
     """Build a cone ``steepness`` x tan(phi) steep of material ``group``, let it come to rest, measure its flank.
 
     steepness > 1 starts above repose (the heap must slump to its angle); < 1 starts below it
-    (the heap must stand). Rigid-plastic limit and solver settings of ``--scale smoke``; mu
+    (the heap must stand). Solver settings of ``--scale`` ``scale``: smoke is the rigid-plastic
+    limit (CPU), paper the collection's elastic groups (the GPU check at paper pile size); mu
     overrides the group's friction coefficient (else ``mu_from_angle(phi)``), ground_friction
     the floor's (else ``SolverConfig.ground_friction``).
     Returns the group's phi and mu, the built and resting flank angles [deg], peak heights [m],
     particles and settle time [s].
     """
     require_newton()
-    from pbdata.generators.mpm.sim import MpmScene
+    from pbdata.generators.mpm.sim import single_scene
 
     mat = GROUPS[group]
     if mu is not None:
         mat = _MuOverride(**dataclasses.asdict(mat), mu=float(mu))
-    base = config_for_scale("smoke")
+    base = config_for_scale(scale)
     # force tolerance 3 %: a low-friction heap spreads into a thin apron whose floor contacts the
     # solver partly resolves by projection, not impulse (1400 at rest: 0.981 M g after 8 s)
     cfg = dataclasses.replace(base, scene=dataclasses.replace(base.scene, task_side_m=side_m,
@@ -86,12 +87,12 @@ def repose_angle(group: int, steepness: float = 1.6, height_m: float = 0.8, side
         raise ValueError(f"side_m={side_m} m is too small for a {height_m} m heap that may spread to "
                          f"{spread_m:.2f} m radius; pass side_m >= {2 * spread_m + 0.2:.1f}")
     q0 = lattice([heap], side_m, cfg.solver.spacing_m)
-    scene = MpmScene(cfg, mat, q0, side_m)
+    scene = single_scene(cfg, mat, q0, side_m)
     settled = scene.settle()
     radius, spacing = scene.radius, cfg.solver.spacing_m
     built_deg, built_peak = profile_slope_deg(q0, radius, spacing)
     rest_deg, rest_peak = profile_slope_deg(scene.positions(), radius, spacing)
-    return {"group": group, "friction_deg": mat.friction_deg, "friction_mu": mat.friction_mu,
+    return {"group": group, "scale": scale, "device": str(scene.device), "friction_deg": mat.friction_deg, "friction_mu": mat.friction_mu,
             "steepness": steepness, "ground_friction": cfg.solver.ground_friction, "built_deg": built_deg, "rest_deg": rest_deg,
             "built_peak_m": built_peak, "rest_peak_m": rest_peak, "peak_loss": 1.0 - rest_peak / built_peak, "particles": int(q0.shape[0]),
             "settle_s": settled["settle_s"], "floor_force_ratio": settled["floor_force_ratio"]}

@@ -1,13 +1,23 @@
-"""The MPM collection as a resumable ``pbdata.generate.Plan``: one unit = one segment.
+"""The MPM collection as a resumable ``pbdata.generate.Plan``: one unit = one batch of segments.
 
 A segment settles a freshly built pile (scene seed from the run seed, source and scene
 index), then runs its consecutive scoops; between scoops the bucket is emptied out of the
 scene, parked, and the pile relaxes (App. C.2: unloading, cleaning and reset between
 scoops). Every scoop becomes one record, failed ones included (valid False, NaN outcomes).
+
+A batch (``MpmConfig.scenes_per_batch`` consecutive segments) is one Newton model holding
+every segment's scene in its own tile (``sim.MpmBatch``); each segment runs its own schedule
+as a generator (``_segment_proc``) and all advance in lockstep, one shared solver step at a
+time. A segment checkpoints itself after settling and after every scoop
+(``<out>.units/unit-BBBB/segment-SSSS.pkl``), so a killed batch loses at most the scoop in
+flight per scene, and a time budget (``TimeBudget``) lets a scene start its next scoop only
+when the scoop would end before the deadline: the batch then stops with every scene at a
+checkpoint (``pbdata.generate.BudgetStop``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import logging
 import math
@@ -16,14 +26,15 @@ import pickle
 import platform
 import subprocess
 import sys
+import time
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from pbdata.errors import PbdataError
-from pbdata.generate import Plan
+from pbdata.generate import BudgetStop, Plan
 from pbdata.generators.mpm.config import MpmConfig, SegmentSpec, config_for_scale
 from pbdata.generators.mpm.controller import CONTROLLER_VISIBLE, draw_scoop
 from pbdata.generators.mpm.materials import GROUPS
@@ -66,45 +77,75 @@ def scene_seed(seed: int, spec: SegmentSpec) -> int:
     return int(ss.generate_state(1, dtype=np.uint32)[0])
 
 
+@dataclasses.dataclass
+class TimeBudget:
+    """Start a piece of work only when its estimate ends before ``deadline`` (``time.monotonic()`` s)."""
+
+    deadline: float
+    safety: float = 1.25
+    """Estimates are multiplied by this [-]: a scoop's step time varies with the scenes still running."""
+    reserve_s: float = 10.0
+    """Kept free at the end for the checkpoint writes and the commit after the last piece [s]."""
+
+    def fits(self, seconds: float | None) -> bool:
+        """True when work of about ``seconds`` ends in time; None (nothing measured yet) always fits,
+        so a run makes progress even before it has timed anything."""
+        return seconds is None or time.monotonic() + self.safety * seconds + self.reserve_s <= self.deadline
+
+    def left_s(self) -> float:
+        return self.deadline - time.monotonic()
+
+
 def plan(
     scale: str = "paper",
     seed: int = 0,
     *,
     config: MpmConfig | None = None,
+    scenes: int | None = None,
     on_scoop: Callable[[dict], None] | None = None,
     progress: bool = True,
 ) -> Plan:
-    """The ``pbdata generate mpm`` plan: one unit per segment of ``config.segments``.
+    """The ``pbdata generate mpm`` plan: one unit per batch of ``config.scenes_per_batch`` segments.
 
     scale: smoke | paper | large (``config_for_scale``); config overrides it when given.
+    scenes: segments per batch (``--scenes``; sets ``scenes_per_batch``, part of the stored config).
     on_scoop: called after every scoop with a dict of its ids and timings (also logged).
     """
     require_newton()
     cfg = config or config_for_scale(scale, seed)
+    if scenes is not None:
+        cfg = dataclasses.replace(cfg, scenes_per_batch=scenes)
     hidden = dict(HIDDEN_FIELDS)
     if cfg.record_timing:
         hidden["scoop_wall_s"] = ("float64", ())
+    batches = cfg.batches()
+    stats: dict[str, float] = {}  # timings of this process's batches, for the time budget
 
-    def make_unit(u: int, unit_dir: Path | None = None) -> list[Episode]:
-        return [run_segment(cfg, u, on_scoop=on_scoop, progress=progress, unit_dir=unit_dir)]
+    def make_unit(b: int, unit_dir: Path | None = None, deadline: float | None = None) -> list[Episode]:
+        return run_batch(cfg, batches[b], on_scoop=on_scoop, progress=progress,
+                         unit_dir=None if unit_dir is None else Path(unit_dir) / f"unit-{b:04d}",
+                         budget=None if deadline is None else TimeBudget(deadline), stats=stats)
 
     return Plan(
         generator=f"mpm/{cfg.scale}",
         config=cfg.to_dict(),
-        unit_count=len(cfg.segments),
+        unit_count=len(batches),
         make_unit=make_unit,
         hidden_fields=hidden,
         optional_fields=("controller", "controller_visible"),
         batch_units=1,
         unit_checkpoints=True,
+        unit_deadline=True,
         made_on=lambda: made_on(cfg),
     )
 
 
 def made_on(cfg: MpmConfig) -> dict:
     """The simulating device as warp sees it (asked in a subprocess: this process forks the
-    workers and must not hold a CUDA context), with warp and newton versions. On a GPU:
-    {"device": "cuda:0", "gpu": "NVIDIA H100 80GB HBM3", ...}; on the CPU gpu is ""."""
+    workers and must not hold a CUDA context), with warp and newton versions and the code
+    (``stamp``, and the commit: ``$PBBENCH_COMMIT`` where the tree has no .git, else
+    ``code_version()``). On a GPU: {"device": "cuda:0", "gpu": "NVIDIA H100 80GB HBM3", ...}; on
+    the CPU gpu is ""."""
     code = ("import warp as wp, sys; wp.config.quiet = True; wp.init(); "
             f"d = wp.get_device({cfg.solver.device!r}) if {cfg.solver.device!r} else wp.get_preferred_device(); "
             "print('device=' + d.alias); print('gpu=' + (d.name if d.is_cuda else ''))")
@@ -124,7 +165,8 @@ def made_on(cfg: MpmConfig) -> dict:
             versions[pkg] = version(pkg)
         except PackageNotFoundError:
             versions[pkg] = ""
-    return {"device": device, "gpu": gpu, "cpu": platform.processor() or platform.machine(), "versions": versions}
+    return {"device": device, "gpu": gpu, "cpu": platform.processor() or platform.machine(), "versions": versions,
+            "code": stamp(), "commit": os.environ.get("PBBENCH_COMMIT") or code_version()}
 
 
 def require_newton() -> None:
@@ -136,14 +178,27 @@ def require_newton() -> None:
 
 
 def build_scene(cfg: MpmConfig, spec: SegmentSpec, seed_value: int, cache_dir: str | None = None):
-    """Build (not settle) the Newton scene of a segment."""
-    from pbdata.generators.mpm.sim import MpmScene
+    """Build (not settle) the Newton scene of a segment, alone in its model."""
+    from pbdata.generators.mpm.sim import MpmBatch
+
+    return MpmBatch(cfg, [_scene_spec(cfg, spec, seed_value)], cache_dir=cache_dir).scenes[0]
+
+
+def build_batch(cfg: MpmConfig, units: Sequence[int], cache_dir: str | None = None):
+    """Build (not settle) one Newton model holding the scenes of segments ``units``, in that order."""
+    from pbdata.generators.mpm.sim import MpmBatch
+
+    return MpmBatch(cfg, [_scene_spec(cfg, cfg.segments[u], scene_seed(cfg.seed, cfg.segments[u])) for u in units],
+                    cache_dir=cache_dir)
+
+
+def _scene_spec(cfg: MpmConfig, spec: SegmentSpec, seed_value: int):
+    from pbdata.generators.mpm.sim import SceneSpec
 
     mat = GROUPS[spec.material_group]
     rng = np.random.default_rng(seed_value)
     heaps = draw_heaps(rng, spec.task_side_m, cfg.scene, mat.friction_deg)
-    positions = lattice(heaps, spec.task_side_m, cfg.solver.spacing_m)
-    return MpmScene(cfg, mat, positions, spec.task_side_m, cache_dir=cache_dir)
+    return SceneSpec(mat, lattice(heaps, spec.task_side_m, cfg.solver.spacing_m), spec.task_side_m)
 
 
 def run_segment(
@@ -152,27 +207,87 @@ def run_segment(
     *,
     on_scoop: Callable[[dict], None] | None = None,
     progress: bool = False,
-    scene=None,
     unit_dir: str | Path | None = None,
 ) -> Episode:
-    """Simulate segment ``u`` of the collection and return its episode (deterministic in cfg.seed, u).
+    """Simulate segment ``u`` alone and return its episode (deterministic in cfg.seed, u); see ``run_batch``."""
+    return run_batch(cfg, [u], on_scoop=on_scoop, progress=progress, unit_dir=unit_dir)[0]
 
-    unit_dir: where the segment checkpoints itself after settling and after every scoop
-    (``segment-UUUU.pkl``: scene snapshot, rng state, records so far). A segment that finds
-    its checkpoint there continues from it instead of starting over, so a killed paper-scale
-    collection loses at most the scoop (or settle) in flight per worker (10-min GPU calls; a
-    segment takes longer).
+
+def run_batch(
+    cfg: MpmConfig,
+    units: Sequence[int],
+    *,
+    on_scoop: Callable[[dict], None] | None = None,
+    progress: bool = False,
+    unit_dir: str | Path | None = None,
+    budget: TimeBudget | None = None,
+    stats: dict[str, float] | None = None,
+) -> list[Episode]:
+    """Simulate segments ``units`` in one Newton model, in lockstep; return their episodes in order.
+
+    unit_dir: where each segment checkpoints itself after settling and after every scoop
+    (``segment-SSSS.pkl``: scene snapshot, rng state, records so far; the last one marks the
+    segment complete). A segment that finds its checkpoint there continues from it instead of
+    starting over, so a killed paper-scale collection loses at most the scoop (or settle) in
+    flight per scene (10-min GPU calls; a segment takes longer). Segments already complete
+    are not simulated again (and not built into the model).
+    budget: start each settle and scoop only when it fits (``TimeBudget``); when any segment
+    had to stop, raises ``BudgetStop`` once every scene is at a checkpoint.
+    stats: timings kept across this process's batches (build, settle, step), so the budget can
+    tell before building whether a new batch would settle in time.
     """
+    stats = {} if stats is None else stats
+    folder = None if unit_dir is None else Path(unit_dir)
+    paths = {u: None if folder is None else folder / f"segment-{u:04d}.pkl" for u in units}
+    saved = {u: _load_checkpoint(paths[u], cfg, u) for u in units}
+    episodes = {u: Episode(s["records"]) for u, s in saved.items() if s is not None and s.get("complete")}
+    todo = [u for u in units if u not in episodes]
+    if todo:
+        if budget is not None and "build_s" in stats:
+            settles = any(saved[u] is None for u in todo)
+            est = stats["build_s"] + (stats["settle_steps"] * stats["step_wall_s"] if settles else 0.0)
+            if not budget.fits(est):
+                raise BudgetStop(f"segments {todo[0]}..{todo[-1]}: a new batch (build {stats['build_s']:.0f} s"
+                                 f"{', settle' if settles else ''}) would not end in the {budget.left_s():.0f} s left")
+        t0 = time.perf_counter()
+        batch = build_batch(cfg, todo)
+        stats["build_s"] = time.perf_counter() - t0
+        bar = _bar(sum(cfg.segments[u].scoop_count for u in todo),
+                   f"segments {todo[0]}..{todo[-1]}" if len(todo) > 1 else
+                   f"segment {todo[0]} ({cfg.segments[todo[0]].source}, {cfg.segments[todo[0]].material_group})",
+                   progress)
+        bar.update(sum(len(saved[u]["records"]) for u in todo if saved[u] is not None))
+        procs = {k: _segment_proc(cfg, u, batch.scenes[k], paths[u], saved[u], budget, on_scoop, bar, stats)
+                 for k, u in enumerate(todo)}
+        try:
+            done = batch.drive(procs)
+        finally:
+            bar.close()
+        if batch.step_wall_s is not None:
+            stats["step_wall_s"] = batch.step_wall_s
+        stopped = [u for k, u in enumerate(todo) if done[k] is None]
+        if stopped:
+            raise BudgetStop(f"segments {stopped} stopped at their checkpoints with {budget.left_s():.0f} s left")
+        episodes.update({u: done[k] for k, u in enumerate(todo)})
+    return [episodes[u] for u in units]
+
+
+def _segment_proc(cfg: MpmConfig, u: int, scene, ckpt: Path | None, saved: dict | None, budget: TimeBudget | None,
+                  on_scoop, bar, stats: dict):
+    """Segment ``u`` on ``scene`` as a lockstep generator (``MpmBatch.drive``): settle (or restore
+    the checkpoint), then every scoop. Returns its Episode, or None when the budget stopped it."""
     spec = cfg.segments[u]
     mat = GROUPS[spec.material_group]
     sseed = scene_seed(cfg.seed, spec)
     rng = np.random.default_rng([cfg.seed, u])
     grid = CropGrid()
-    scene = scene or build_scene(cfg, spec, sseed)
-    ckpt = None if unit_dir is None else Path(unit_dir) / f"segment-{u:04d}.pkl"
-    saved = _load_checkpoint(ckpt, cfg, u)
+    batch = scene.batch
     if saved is None:
-        settled = scene.settle()
+        settle_bound = stats.get("settle_steps", cfg.scene.settle_max_s / scene.dt)
+        if budget is not None and not budget.fits(_seconds(settle_bound, batch.step_wall_s)):
+            return None
+        settled = yield from scene.settle_proc()
+        stats["settle_steps"] = max(stats.get("settle_steps", 0.0), settled["settle_s"] / scene.dt)
         work_heading = float(rng.uniform(-math.pi, math.pi))
         records: list[Record] = []
         if ckpt is not None:  # settling a paper pile alone can take minutes of a 10-min call
@@ -182,16 +297,19 @@ def run_segment(
         rng.bit_generator.state = saved["rng"]
         settled, work_heading, records = saved["settled"], saved["work_heading"], saved["records"]
         log.info("mpm segment %d resumed after scoop %d", u, len(records))
-    bar = _bar(spec.scoop_count, f"segment {u} ({spec.source}, {spec.material_group})", progress)
-    bar.update(len(records))
     for i in range(len(records) + 1, spec.scoop_count + 1):
         world_map = scene.world_map(grid)
         terrain = scene.terrain()
         centre = (float(terrain[:, 0].mean()), float(terrain[:, 1].mean()))
         sp = draw_scoop(rng, world_map, grid.world_cell_m, work_heading, centre, spec.task_side_m,
                         mat.density_kg_m3, cfg.controller)
+        if budget is not None and not budget.fits(_seconds(scene.scoop_steps_bound(sp, world_map, grid),
+                                                           batch.step_wall_s)):
+            log.info("mpm segment %d: scoop %d would not end in the %.0f s left; stopping at its checkpoint", u, i,
+                     budget.left_s())
+            return None  # the checkpoint holds the rng state before this draw: a resume draws it again
         pre_h, pre_v = scene.scan(sp.transform, grid)
-        res = scene.scoop(sp, world_map, grid)
+        res = yield from scene.scoop_proc(sp, world_map, grid)
         if res.failure_reason == "solver_divergence":
             post_h, post_v = np.full(CROP_SHAPE, np.nan, np.float32), np.zeros(CROP_SHAPE, bool)
         else:
@@ -206,18 +324,42 @@ def run_segment(
             on_scoop(info)
         bar.set_postfix(s_per_scoop=f"{res.wall_s:.1f}", valid=res.valid)
         bar.update(1)
-        if res.failure_reason == "solver_divergence":
-            break  # the scene is lost; the segment ends with this invalid record
-        if ckpt is not None and i < spec.scoop_count:
-            _save_checkpoint(ckpt, _checkpoint(cfg, u, scene, rng, settled, work_heading, records))
-    bar.close()
+        last = i == spec.scoop_count or res.failure_reason == "solver_divergence"
+        if ckpt is not None:
+            _save_checkpoint(ckpt, _checkpoint(cfg, u, None if last else scene, rng, settled, work_heading, records))
+        if last:
+            break  # after a divergence the scene is lost; the segment ends with that invalid record
     return Episode(records)
 
 
+def _seconds(steps: float, step_wall_s: float | None) -> float | None:
+    """Wall time of ``steps`` lockstep rounds at the measured rate, None before any was measured."""
+    return None if step_wall_s is None else steps * step_wall_s
+
+
 def _checkpoint(cfg: MpmConfig, u: int, scene, rng, settled: dict, work_heading: float, records: list) -> dict:
-    """What a segment needs to continue after its last finished scoop (or after settling)."""
-    return {"config": cfg.to_dict(), "code_version": code_version(), "unit": u, "scene": scene.snapshot(),
+    """What segment ``u`` needs to continue after its last finished scoop (or after settling);
+    ``scene`` None marks it complete (its records are all there is to keep)."""
+    return {"config": cfg.to_dict(), "code_version": stamp(), "unit": u, "complete": scene is None,
+            "scene": None if scene is None else {k: _pack_array(v) for k, v in scene.snapshot().items()},
             "rng": rng.bit_generator.state, "settled": settled, "work_heading": work_heading, "records": records}
+
+
+def _pack_array(a: np.ndarray) -> dict:
+    """Byte-shuffled, deflated copy of an array: the float32 state of a pile at rest packs to a
+    fraction (zeros and near-constant high bytes), so checkpoints fit the GPU window's returns."""
+    a = np.ascontiguousarray(a)
+    rows = a.reshape(a.shape[0] if a.ndim else 1, -1).view(np.uint8)
+    planes = rows.reshape(rows.shape[0], -1, a.dtype.itemsize).transpose(2, 1, 0)  # byte k of every value together
+    return {"dtype": a.dtype.str, "shape": a.shape, "zlib": zlib.compress(np.ascontiguousarray(planes).tobytes(), 6)}
+
+
+def _unpack_array(d: dict) -> np.ndarray:
+    dtype, shape = np.dtype(d["dtype"]), tuple(d["shape"])
+    rows = shape[0] if shape else 1
+    flat = np.frombuffer(zlib.decompress(d["zlib"]), np.uint8)
+    planes = flat.reshape(dtype.itemsize, -1, rows)
+    return np.ascontiguousarray(planes.transpose(2, 1, 0)).view(dtype).reshape(shape)
 
 
 def _save_checkpoint(path: Path, payload: dict) -> None:
@@ -241,10 +383,28 @@ def _load_checkpoint(path: Path | None, cfg: MpmConfig, u: int) -> dict | None:
                           "delete it to rerun the segment") from None
     if not isinstance(saved, dict) or saved.get("unit") != u or saved.get("config") != cfg.to_dict():
         raise PbdataError(f"{path}: checkpoint of another run's segment; delete it or rerun with the flags that made it")
-    if saved.get("code_version") != code_version():
+    if saved.get("code_version") != stamp():
         raise PbdataError(f"{path}: checkpoint made by other code ({saved.get('code_version')}, now "
-                          f"{code_version()}); delete it to rerun the segment with this code")
+                          f"{stamp()}); delete it to rerun the segment with this code")
+    if saved.get("scene") is not None:
+        saved["scene"] = {k: _unpack_array(v) for k, v in saved["scene"].items()}
     return saved
+
+
+def stamp() -> str:
+    """The generator's code: a digest of ``pbdata/generators/mpm/*.py`` and ``pbdata/schema.py``.
+
+    Checkpoints carry it and continue only under the same code. A digest of the sources, not the
+    git commit: a copy of the tree without its .git (a GPU machine) has no commit, and the commits
+    between GPU windows that only add data archives change no code.
+    """
+    import hashlib
+
+    here = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for f in sorted(here.glob("*.py")) + [here.parents[1] / "schema.py"]:
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return f"mpm-src-{h.hexdigest()[:16]}"
 
 
 def _record(cfg, u, i, spec, sseed, sp, res, pre_h, pre_v, post_h, post_v, settled) -> Record:
@@ -284,4 +444,5 @@ def _bar(total: int, desc: str, enabled: bool):
     return tqdm(total=total, desc=desc, unit="scoop", disable=not enabled, leave=False, position=1)
 
 
-__all__ = ["HIDDEN_FIELDS", "build_scene", "made_on", "plan", "require_newton", "run_segment", "scene_seed"]
+__all__ = ["HIDDEN_FIELDS", "TimeBudget", "build_batch", "build_scene", "made_on", "plan", "require_newton",
+           "run_batch", "run_segment", "scene_seed", "stamp"]

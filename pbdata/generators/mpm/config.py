@@ -309,12 +309,20 @@ class MpmConfig:
     """The collection: one entry per segment, in episode order."""
     record_timing: bool = False
     """Store per-scoop wall time in hidden/scoop_wall_s (breaks bit-identical content hashes)."""
+    scenes_per_batch: int = 1
+    """Consecutive segments simulated together in one Newton model, stepped in lockstep (one work
+    unit; ``--scenes``). They share the solver's per-step overhead (on an H100, issue 7: 8 scenes
+    at once ~2.5x the scene-steps/s of one) and cannot touch (each in its own 30 m tile). Records
+    equal a run of one scene at a time in actions and in load and surface, not grain by grain
+    (granular flow is chaotic; the solver's convergence test spans the whole model)."""
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
             raise ValueError(f"scale must be one of {SCALES}, got {self.scale!r}")
         if not isinstance(self.seed, int) or self.seed < 0:  # numpy SeedSequence entropy is non-negative
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if not isinstance(self.scenes_per_batch, int) or not 1 <= self.scenes_per_batch <= 64:
+            raise ValueError(f"scenes_per_batch must be an integer in [1, 64], got {self.scenes_per_batch!r}")
         from pbdata.generators.mpm.materials import GROUPS
 
         for i, s in enumerate(self.segments):
@@ -326,6 +334,11 @@ class MpmConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return json_ready(dataclasses.asdict(self))
+
+    def batches(self) -> list[tuple[int, ...]]:
+        """The work units: consecutive segment numbers, ``scenes_per_batch`` at a time."""
+        n, k = len(self.segments), self.scenes_per_batch
+        return [tuple(range(b, min(b + k, n))) for b in range(0, n, k)]
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> MpmConfig:

@@ -21,6 +21,23 @@ WORLD_CENTRE_M = 15.0
 DYNAMIC, KINEMATIC, INACTIVE, REMOVED = 0, 1, 2, 3
 
 
+def batch_offsets(count: int, pitch_m: float) -> np.ndarray:
+    """World offsets of the scenes of one batch (one Newton model): (count, 3) [m].
+
+    Scene k keeps its own 30 m world frame and is placed at ``offsets[k]`` in the shared
+    model, on a square lattice of ``pitch_m`` tiles (columns ceil(sqrt(count))), scene 0 at
+    the origin. With ``pitch_m`` the world side, scene k owns the tile [offset, offset +
+    pitch_m) in x and y: task regions (at most 15 m, centred in their tile) stay at least
+    ``pitch_m - 15`` m apart, far beyond the bucket's reach (~3 m) and any spill, so no grid
+    node or collider ever sees two scenes.
+    """
+    if count < 1:
+        raise ValueError(f"count must be >= 1, got {count}")
+    cols = math.ceil(math.sqrt(count))
+    k = np.arange(count)
+    return np.stack([(k % cols) * pitch_m, (k // cols) * pitch_m, np.zeros(count)], axis=1).astype(np.float64)
+
+
 @dataclasses.dataclass(frozen=True)
 class Heap:
     """One dumped conical heap with a flat crest."""

@@ -108,19 +108,8 @@ def newton_ok():
     pytest.importorskip("warp")
 
 
-def test_tiny_scene_settles_with_floor_force_equal_to_weight(newton_ok):
-    """Settle a tiny pile until the floor carries M g within 1 % and nothing moves."""
-    from pbdata.generators.mpm.collect import build_scene, scene_seed
-
-    cfg = _tiny_cfg()
-    scene = build_scene(cfg, cfg.segments[0], scene_seed(0, cfg.segments[0]))
-    info = scene.settle()
-    # spread over scene seeds 0..9 (warp CPU): floor force / M g 0.99997..1.00004, speed quantile
-    # 0.00006..0.0023 m/s against 0.05 m/s; every seed settled at the first check (0.3 s)
-    assert abs(info["floor_force_ratio"] - 1.0) <= 0.01
-    assert info["speed_mps"] <= cfg.scene.settle_speed_mps
-    assert info["max_speed_mps"] >= info["speed_mps"]
-    assert np.all(scene.positions()[:, 2] > -cfg.solver.voxel_m)
+# The tiny scene settling to M g (floor force, speeds, above the floor) is checked in
+# test_mpm_batch.py::test_two_scenes_settle_in_one_model_each_on_its_own, as scene 0 of a batch.
 
 
 @pytest.fixture(scope="module")

@@ -70,3 +70,13 @@ def test_a_unit_stops_at_its_own_checkpoint_and_resume_continues_it(tmp_path):
     store = generate.run(_stepping_plan(log, 0.0), out, mode="resume", progress=False, workers=1)
     assert store.complete and sorted(log[seen:] + log[:seen]) == [(u, k) for u in range(3) for k in range(3)]
     assert not generate.unit_dir_of(out).exists()
+
+
+def test_mpm_time_budget_fits_only_what_ends_in_time():
+    """Start work whose estimate (times the safety factor, plus the reserve) ends before the
+    deadline; start anything while nothing has been timed."""
+    from pbdata.generators.mpm.collect import TimeBudget
+
+    b = TimeBudget(time.monotonic() + 100.0, safety=1.25, reserve_s=10.0)
+    assert b.fits(None) and b.fits(60.0) and not b.fits(80.0)
+    assert 99.0 < b.left_s() <= 100.0
