@@ -56,6 +56,10 @@ def _parser() -> argparse.ArgumentParser:
     _common_generate_flags(ms)
     mpm = gsub.add_parser("mpm", help="Newton/MPM granular excavation collection (paper App. C); needs the mpm extra")
     _common_generate_flags(mpm)
+    mpm.add_argument("--scenes", type=_positive, default=None,
+                     help="segments stepped together in one Newton model (a unit of work; default: the preset's)")
+    mpm.add_argument("--time-budget", type=_positive_float, default=None, metavar="SECONDS",
+                     help="stop cleanly at a scoop checkpoint before this many seconds have passed; --resume continues")
     _scan_parsers(sub)
     return p
 
@@ -121,6 +125,16 @@ def _common_generate_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=_positive, default=None,
                    help="processes building units in parallel (default: one per core); output does not depend on it")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
 
 
 def _positive(text: str) -> int:
@@ -249,10 +263,16 @@ def _run(args: argparse.Namespace) -> int:
         else:
             from pbdata.generators.mpm import plan as mpm_plan
 
-            p = mpm_plan(args.scale, seed=args.seed, progress=not args.no_progress and args.workers == 1)
+            p = mpm_plan(args.scale, seed=args.seed, scenes=args.scenes,
+                         progress=not args.no_progress and args.workers == 1)
         if args.batch_units:
             p.batch_units = args.batch_units
-        store = generate.run(p, args.out, mode=mode, progress=not args.no_progress, workers=args.workers)
+        budget = getattr(args, "time_budget", None)
+        store = generate.run(p, args.out, mode=mode, progress=not args.no_progress, workers=args.workers,
+                             time_budget_s=budget)
+        if budget is not None and not store.complete:
+            print(f"{args.out}: stopped inside the time budget at {store.units_done} of {store.planned_units} units; "
+                  "continue with --resume")
         print(f"{args.out}: {store.n_records} records, {store.n_episodes} segments, hash {store.content_hash[:16]}")
         return 0
     if args.command in ("import-scans", "render-scans"):
