@@ -24,6 +24,7 @@ import pandas as pd
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
 from pbbench.protocols import real
+from pbbench.protocols.metrics import J_REAL_HEIGHT_SCALE_M, J_REAL_VOLUME_SCALE_M3
 from pbdata.errors import StoreError
 
 METRICS = ("height_mm", "volume_m3", "J_real")
@@ -36,8 +37,8 @@ REAL_TRAIN = {
     # loss scales; F, q and R are unmeasured in scan data and carry no loss
     "models": ("local", "pilebelief"), "local_epochs": 80, "residual_epochs": 80, "rollout_epochs": 0,
     "local_lr": 2e-4, "residual_lr": 2e-4, "batch_size": 16, "weight_decay": 1e-5, "grad_clip": 5.0,
-    "outcome_norm": "fixed", "outcome_scales": (real.J_REAL_SCALES[1], 100.0, 0.5, 0.5),
-    "height_loss_scale_m": real.J_REAL_SCALES[0], "smooth_l1_beta": 1e-3, "matched_weight": 0.0,
+    "outcome_norm": "fixed", "outcome_scales": (J_REAL_VOLUME_SCALE_M3, 100.0, 0.5, 0.5),
+    "height_loss_scale_m": J_REAL_HEIGHT_SCALE_M, "smooth_l1_beta": 1e-3, "matched_weight": 0.0,
 }
 EPOCH_CHOICES = (0.25, 0.5, 1.0)
 """Fractions of the epoch budget tried per model; the dev segments pick one (App. D: model
@@ -144,7 +145,7 @@ def seed_errors(ctx: RunContext) -> dict[int, dict]:
 def _segment_j(errors: pd.DataFrame) -> pd.Series:
     """Per-segment J_real (segment means of the height and volume errors)."""
     h, v = real.per_segment(errors, "height_m"), real.per_segment(errors, "volume_m3")
-    return 0.5 * (h / real.J_REAL_SCALES[0] + v / real.J_REAL_SCALES[1])
+    return 0.5 * (h / J_REAL_HEIGHT_SCALE_M + v / J_REAL_VOLUME_SCALE_M3)
 
 
 def table5(ctx: RunContext) -> tuple[list[lb.Row], dict]:

@@ -24,6 +24,12 @@ def height_mae_m(pred_m: np.ndarray, target_m: np.ndarray, valid: np.ndarray) ->
     return float(np.abs(pred_m - target_m)[v].mean())
 
 
+def target_height_mae_m(pred_m: np.ndarray, target_m: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """(B,) mean |error| over each target's valid cells (0 for a target without one); (B, A, L) each."""
+    v = valid.astype(bool)
+    return np.where(v, np.abs(pred_m - target_m), 0).sum((1, 2)) / np.maximum(v.sum((1, 2)), 1)
+
+
 def outcome_mae(pred: np.ndarray, target: np.ndarray, measured: np.ndarray | None = None) -> np.ndarray:
     """(4,) per-output MAE over targets whose channel is measured; (B, 4) each."""
     m = np.ones_like(target, bool) if measured is None else measured.astype(bool)

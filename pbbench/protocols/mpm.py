@@ -16,6 +16,7 @@ import pandas as pd
 import torch
 
 from pbbench.protocols import require_store
+from pbbench.protocols.metrics import target_height_mae_m
 from pbbench.stats import paired_bootstrap_ci
 
 GROUP_COLUMNS = ("material_group", "source", "scenario", "scene_seed")
@@ -155,9 +156,7 @@ def target_errors(model, store, records: np.ndarray, window: str, device: str = 
             batch = intervene(dict(batch))
         pred = model.predict_batch(batch)
         d, o = pred.delta_m.cpu().numpy(), pred.outcome.cpu().numpy()
-        v = b["target_valid"].astype(bool)
-        err = np.abs(d - b["target_delta_m"])
-        h = np.where(v, err, 0).sum((1, 2)) / np.maximum(v.sum((1, 2)), 1)
+        h = target_height_mae_m(d, b["target_delta_m"], b["target_valid"])
         rows.append(pd.DataFrame({"record": b["record"], "height_mm": 1000 * h,
                                   "V_l": 1000 * np.abs(o[:, 0] - b["target_outcome"][:, 0]),
                                   "F_kn": np.abs(o[:, 1] - b["target_outcome"][:, 1])}))

@@ -26,17 +26,11 @@ import numpy as np
 import pandas as pd
 import torch
 
+from pbbench.protocols.metrics import joint_error_real, target_height_mae_m
 from pbdata.dataset import TransitionView
 
-J_REAL_SCALES = (0.1443, 0.2127)
-"""(height m, bucket volume m3) normalisers of J_real (App. D)."""
 K = 3
 """Completed interactions a model receives."""
-
-
-def j_real(height_m: float, volume_m3: float) -> float:
-    """0.5 (e_H / 0.1443 m + e_V / 0.2127 m3)."""
-    return 0.5 * (height_m / J_REAL_SCALES[0] + volume_m3 / J_REAL_SCALES[1])
 
 
 def interface(batch: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -162,8 +156,7 @@ def target_errors(model, view: TransitionView, device: str = "cpu", intervene=No
             batch = intervene(dict(batch))
         pred = model.predict_batch(batch)
         d, o = pred.delta_m.cpu().numpy(), pred.outcome.cpu().numpy()
-        v = b["target_valid"].astype(bool)
-        h = np.where(v, np.abs(d - b["target_delta_m"]), 0).sum((1, 2)) / np.maximum(v.sum((1, 2)), 1)
+        h = target_height_mae_m(d, b["target_delta_m"], b["target_valid"])
         # a target without a logged bucket volume has no volume error (NaN: left out of its segment's mean)
         vol = np.where(b["target_outcome_measured"][:, 0], np.abs(o[:, 0] - b["target_outcome"][:, 0]), np.nan)
         rows.append(pd.DataFrame({"record": b["record"], "episode_id": b["episode_id"], "height_m": h,
@@ -174,4 +167,4 @@ def target_errors(model, view: TransitionView, device: str = "cpu", intervene=No
 def scores(errors: pd.DataFrame) -> dict[str, float]:
     """Segment-equal height_mm, volume_m3 and J_real of per-target errors."""
     h, v = segment_mean(errors, "height_m"), segment_mean(errors, "volume_m3")
-    return {"height_mm": 1000.0 * h, "volume_m3": v, "J_real": j_real(h, v)}
+    return {"height_mm": 1000.0 * h, "volume_m3": v, "J_real": joint_error_real(h, v)}

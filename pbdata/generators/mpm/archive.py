@@ -37,7 +37,7 @@ PIECE_MIB = 16
 MAX_TOTAL_MIB = 63
 """All returned files of a call together, the manifest's few KiB included, stay under 64 MiB [MiB]."""
 COMMIT_MAX_MB = 50
-"""Largest archive committed under data/ [MB] (issue 18)."""
+"""Largest archive committed under data/ [MB] (the repository's limit for one collection archive)."""
 NAME = re.compile(r"^mpm-partial-w(\d+)$")
 
 

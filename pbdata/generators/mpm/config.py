@@ -311,7 +311,7 @@ class MpmConfig:
     """Store per-scoop wall time in hidden/scoop_wall_s (breaks bit-identical content hashes)."""
     scenes_per_batch: int = 1
     """Consecutive segments simulated together in one Newton model, stepped in lockstep (one work
-    unit; ``--scenes``). They share the solver's per-step overhead (on an H100, issue 7: 8 scenes
+    unit; ``--scenes``). They share the solver's per-step overhead (on an H100, measured in an earlier probe: 8 scenes
     at once ~2.5x the scene-steps/s of one) and cannot touch (each in its own 30 m tile). Records
     equal a run of one scene at a time in actions and in load and surface, not grain by grain
     (granular flow is chaotic; the solver's convergence test spans the whole model)."""
