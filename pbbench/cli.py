@@ -6,8 +6,13 @@ import argparse
 import json
 import os
 import sys
+from pathlib import Path
 
 import pbbench
+from pbbench import runner, tables
+from pbbench.context import check_device
+from pbbench.errors import PbbenchError, RunError
+from pbdata.errors import PbdataError
 
 PERF_TARGETS = ("minislope", "train", "mpm", "scans")
 SCALES = ("smoke", "paper", "large")
@@ -17,15 +22,22 @@ def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pbbench", description="PileBelief benchmark harness.")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     run = sub.add_parser("run", help="reproduce a paper table or figure (table1..table9, fig-*, all)")
-    run.add_argument("name", help="table or figure name; `pbbench run --list` prints them")
+    run.add_argument("name", nargs="?", help="table or figure name; `pbbench run --list` prints them")
+    run.add_argument("--list", action="store_true", help="print the table and figure names with what each reproduces")
     run.add_argument("--scale", choices=SCALES, default="smoke", help="smoke (minutes on a CPU) | paper | large")
     run.add_argument("--seeds", type=_positive, default=None, help="training seeds (default: 5 at paper scale, 1 at smoke)")
     run.add_argument("--device", default="cpu", help="torch device: cpu, or cuda / cuda:N on a machine with a GPU")
     run.add_argument("--jobs", type=_positive, default=1,
                      help="processes that train and evaluate independent (group, seed) tasks in parallel")
-    run.add_argument("--mpm-store", metavar="PATH", help="Newton/MPM store of table4/7/8/9 (default data/mpm.zarr at paper scale)")
-    run.add_argument("--data", metavar="STORE",
-                     help="table5 only: a scan store made by `pbdata import-scans` (default: simulated scans, built under runs/)")
+    run.add_argument("--data", metavar="DIR", type=Path,
+                     help="a folder of your stores, one per name the table reads: <panel>.zarr (`pbdata generate minislope "
+                          "--panel P`), mpm.zarr, scans.zarr (`pbdata import-scans`); nothing is generated")
+    run.add_argument("--store", metavar="NAME=PATH", action="append", default=[], type=_store_flag,
+                     help="one store by name (a MiniSlope panel, mpm or scans); repeatable; before --data")
+    run.add_argument("--mpm-store", metavar="PATH", type=Path,
+                     help="same as --store mpm=PATH (default data/mpm.zarr at paper scale)")
+    run.add_argument("--data-seed", type=_non_negative, default=0,
+                     help="seed of the MiniSlope panels generated under runs/ (default 0; not 0: results go under runs/)")
     run.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
     perf = sub.add_parser("perf", help="measure throughput; ratios are to ceilings measured in the same run")
@@ -44,6 +56,20 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _non_negative(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
+    return value
+
+
+def _store_flag(text: str) -> tuple[str, Path]:
+    name, sep, path = text.partition("=")
+    if not sep or not name or not path:
+        raise argparse.ArgumentTypeError(f"expected NAME=PATH (e.g. tiles=data/tiles.zarr), got {text!r}")
+    return name, Path(path)
+
+
 def _positive(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -52,20 +78,24 @@ def _positive(text: str) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from pbbench import tables
-    from pbbench.context import check_device
-
+    if args.list:
+        for name in tables.NAMES:
+            print(f"{name:<18} {tables.DESCRIPTIONS[name]}")
+        return 0
+    if args.name is None:
+        raise RunError("pbbench run: name a table or figure (e.g. `pbbench run table1`); `pbbench run --list` prints them")
     if args.name not in tables.NAMES:
-        print(f"pbbench: error: unknown table {args.name!r}; valid: {', '.join(tables.NAMES)}", file=sys.stderr)
-        return 2
-    if args.data is not None and args.name != "table5":
-        print(f"pbbench: error: --data applies to `pbbench run table5` only; drop it for {args.name}", file=sys.stderr)
-        return 2
+        raise RunError(f"unknown table {args.name!r}; valid: {', '.join(tables.NAMES)} (`pbbench run --list`)")
+    stores = dict(args.store)
+    if args.mpm_store is not None:
+        if "mpm" in stores:
+            raise RunError("--mpm-store and --store mpm=... both name the MPM store; pass one")
+        stores["mpm"] = args.mpm_store
     check_device(args.device)  # before any data, checkpoint or leaderboard is written
     command = "pbbench " + " ".join(args.argv)  # the exact command, for provenance
-    for path in tables.run(args.name, scale=args.scale, seeds=args.seeds, device=args.device,
+    for path in runner.run(args.name, scale=args.scale, seeds=args.seeds, device=args.device,
                            progress=not args.no_progress, command=command, jobs=args.jobs,
-                           mpm_store=args.mpm_store, real_data=args.data):
+                           data_dir=args.data, stores=stores, data_seed=args.data_seed):
         print(path)
     return 0
 
@@ -78,8 +108,6 @@ def _perf(args: argparse.Namespace) -> int:
                   file=sys.stderr)
             return 2
     if args.device is not None:
-        from pbbench.context import check_device
-
         check_device(args.device)
     if args.target == "minislope":
         from pbdata.generators.minislope.perf import measure
@@ -113,16 +141,14 @@ def main(argv: list[str] | None = None) -> int:
     args.argv = argv
     # deterministic cuBLAS on CUDA (set before the first CUDA call; spawned --jobs workers inherit it)
     os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", pbbench.CUBLAS_WORKSPACE_CONFIG)
-    from pbdata.errors import PbdataError
-
     try:
         if args.command == "perf":
             return _perf(args)
         if args.command == "run":
             return _run(args)
-    except PbdataError as e:
+    except (PbbenchError, PbdataError) as e:
         print(f"pbbench: error: {e}", file=sys.stderr)
-        return 1
+        return 2
     raise AssertionError(args.command)
 
 

@@ -1,9 +1,11 @@
 """What one `pbbench run` shares: scale, seeds, device, datasets, trained models, a result cache.
 
-Datasets are generated on first use under ``runs/data/<scale>/`` (resumable) and identified by
-their content hash; checkpoints live under ``runs/<scale>/ckpt/<key>/<model>/seed<s>/model.pt``
-where the key hashes the dataset, the training records and the training config, so a re-run
-reuses finished training and evaluation and only missing work is done.
+Datasets are the user's stores when given (``data_dir``: a folder of ``<panel>.zarr``; ``store_paths``:
+panel -> path), each checked against what the tables need; otherwise they are generated on first use
+under ``runs/data/<scale>/<panel>-seed<data_seed>.zarr`` (resumable). Every store is identified by its
+content hash; checkpoints live under ``runs/<scale>/ckpt/<key>/<model>/seed<s>/model.pt`` where the key
+hashes the dataset, the training records and the training config, so a re-run reuses finished
+training and evaluation and only missing work is done.
 """
 
 from __future__ import annotations
@@ -11,23 +13,52 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pbbench.leaderboard import RUNS
+from pbbench.errors import RunError
+from pbbench.leaderboard import REPO, RUNS, output_dir
 from pbbench.protocols import require_store
-from pbdata.errors import PbdataError
+from pbdata import generate
+from pbdata.errors import PbdataError, StoreError
+from pbdata.generators.minislope import panels
+from pbdata.loaders.scans import importer, render
 from pbdata.store import Store
 
 SMOKE_EPOCH_SCALE = 0.06  # smoke runs: every training stage keeps >= 1 epoch
+NON_PANEL_STORES = ("mpm", "scans")
+"""Store names besides the MiniSlope panels: the Newton/MPM collection and table5's scan store."""
+STORE_NAMES = tuple(panels.PANELS) + NON_PANEL_STORES
+"""Names a store can be given under (`--store NAME=PATH`, ``<data_dir>/<NAME>.zarr``)."""
 
 
 def key_of(*parts: Any) -> str:
     """Short content key of JSON-able parts."""
     return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _make_hint(name: str, scale: str, path: Path) -> str:
+    """The command that makes a store of ``name`` at ``path``."""
+    if name == "mpm":
+        return f"`pbdata generate mpm --scale {scale} --out {path}` (paper scale on a GPU, docs/mpm.md)"
+    if name == "scans":
+        return f"`pbdata import-scans SCANS_DIR --out {path}` (docs/scans.md)"
+    return f"`pbdata generate minislope --panel {name} --scale {scale} --out {path}`"
+
+
+def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
+    """Dotted path of the first key where two JSON-like configs differ, or None when equal."""
+    if isinstance(a, Mapping) and isinstance(b, Mapping):
+        for k in sorted(set(a) | set(b)):
+            if k not in a or k not in b:
+                return f"{prefix}{k}"
+            if (d := _first_difference(a[k], b[k], f"{prefix}{k}.")) is not None:
+                return d
+        return None
+    return None if a == b else prefix.rstrip(".") or "<root>"
 
 
 @dataclasses.dataclass
@@ -41,45 +72,118 @@ class RunContext:
     device: str = "cpu"
     """Torch device for training and evaluation."""
     data_seed: int = 0
-    """Seed of the generated MiniSlope panels."""
+    """Seed of the generated MiniSlope panels (user stores keep their own)."""
     root: Path = RUNS
     """Where datasets, checkpoints and cached results go."""
     progress: bool = True
     """Show progress bars."""
     epoch_scale: float | None = None
     """Override of the training epoch scale (default: 1 at paper scale, 0.06 at smoke)."""
-    mpm_path: Path | None = None
-    """The Newton/MPM store of the MPM tables (default: ``mpm_default_path``)."""
-    real_path: Path | None = None
-    """The scan-data store of table5 (`pbdata import-scans`); None: the simulated-scanner set."""
+    data_dir: Path | None = None
+    """A folder of the user's stores, ``<name>.zarr`` for each name of ``STORE_NAMES`` a table reads
+    (`--data DIR`); none is generated: a missing one is an error."""
+    store_paths: Mapping[str, Path] = dataclasses.field(default_factory=dict)
+    """The user's stores one by one, name -> path (`--store NAME=PATH`, `--mpm-store`); before ``data_dir``."""
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
         self.device = device_key(self.device)  # one name per device in every cache key
+        self.data_dir = Path(self.data_dir) if self.data_dir is not None else None
+        unknown = sorted(set(self.store_paths) - set(STORE_NAMES))
+        if unknown:
+            raise RunError(f"--store {unknown[0]}=...: no table reads a store of that name; names: {', '.join(STORE_NAMES)}")
+        self.store_paths = {k: Path(v) for k, v in self.store_paths.items()}
+        if self.data_dir is not None and not self.data_dir.is_dir():
+            raise RunError(f"--data {self.data_dir}: no such folder; pass a folder holding <panel>.zarr stores "
+                           "(e.g. made by `pbdata generate minislope --panel tiles --out DIR/tiles.zarr`)")
+        if self.data_dir is not None and (self.data_dir / "zarr.json").is_file():
+            raise RunError(f"--data {self.data_dir}: this is one store, not a folder of stores; pass it as "
+                           f"--store NAME={self.data_dir} (NAME one of {', '.join(STORE_NAMES)})")
         self._stores: dict[str, Store] = {}
+        self._sources: dict[str, str] = {}
+
+    def output_dir(self) -> Path:
+        """Where this run's leaderboards, figures and reports go: leaderboards/ for a paper-scale run on the
+        reference panels (data seed 0, no user store), else ``<root>/<scale>/``."""
+        if self.root == RUNS and not self.user_data:
+            return output_dir(self.scale)
+        return self.root / self.scale
+
+    def spec(self) -> dict[str, Any]:
+        """The fields that rebuild this context in another process (``RunContext(**spec)``)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
     # ----------------------------------------------------------------- data
-    def store(self, panel: str) -> Store:
-        """The MiniSlope panel store at this scale, generated (or resumed) on first use."""
-        if panel not in self._stores:
-            from pbdata import generate
-            from pbdata.errors import StoreError
-            from pbdata.generators.minislope import panels
+    def user_path(self, name: str) -> Path | None:
+        """The user's store of ``name`` (`--store`, then `--data`), or None when it is made here."""
+        if name in self.store_paths:
+            return self.store_paths[name]
+        if self.data_dir is not None:
+            return self.data_dir / f"{name}.zarr"
+        return None
 
-            path = self.root / "data" / self.scale / f"{panel}-seed{self.data_seed}.zarr"
-            plan = panels.plan(panel, self.scale, self.data_seed)
-            try:
-                store = Store.open(path)
-                complete = store.units_done == plan.unit_count and store.config == json.loads(json.dumps(plan.config))
-            except StoreError:
-                store, complete = None, False
-            if store is not None:  # a foreign store here would otherwise be resumed or scored
-                require_store(store, plan.generator, f"panel {panel!r} of `pbbench run`", whole=False)
-            if not complete:
-                store = generate.run(plan, path, mode="resume" if path.exists() else "create", progress=self.progress)
-            require_store(store, plan.generator, f"panel {panel!r} of `pbbench run`")
+    @property
+    def user_data(self) -> bool:
+        """Whether any store of this run is the user's rather than this context's own."""
+        return self.data_dir is not None or bool(self.store_paths) or self.data_seed != 0
+
+    def _open_user(self, name: str, path: Path, generator: str, needed_by: str, whole: bool = True) -> Store:
+        """Open the user's store ``path`` for ``name`` and check its generator (one-line errors)."""
+        flag = f"--store {name}={path}" if name in self.store_paths else f"--data {self.data_dir}"
+        if not path.exists():
+            label = {"mpm": "MPM", "scans": "scan"}.get(name, f"{name!r} panel")
+            raise RunError(f"{flag}: no {label} store {path} ({needed_by} reads it); make it with "
+                           f"{_make_hint(name, self.scale, path)}")
+        try:
+            store = Store.open(path)
+        except PbdataError as e:
+            raise RunError(f"{flag}: {e}") from None
+        require_store(store, generator, needed_by, whole=whole)
+        self._sources[name] = "user"
+        return store
+
+    def _check_world(self, panel: str, store: Store) -> None:
+        """MiniSlope stores of one run must share one world config: a model trained on one panel
+        is scored on another, so their physics must be the same."""
+        world = store.config.get("minislope")
+        for other, s in self._stores.items():
+            if other in NON_PANEL_STORES or s.config.get("minislope") is None:
+                continue
+            if (key := _first_difference(s.config["minislope"], world)) is not None:
+                raise RunError(f"{store.path} ({panel}) and {s.path} ({other}) were generated with different "
+                               f"MiniSlope configs (minislope.{key}); generate every panel of one run with the same "
+                               "config")
+
+    def store(self, panel: str) -> Store:
+        """The MiniSlope panel store: the user's when given, else generated (or resumed) here on first use."""
+        if panel not in self._stores:
+            needed_by = f"panel {panel!r} of `pbbench run`"
+            user = self.user_path(panel)
+            if user is not None:
+                store = self._open_user(panel, user, f"minislope/{panel}", needed_by)
+            else:
+                path = self.root / "data" / self.scale / f"{panel}-seed{self.data_seed}.zarr"
+                plan = panels.plan(panel, self.scale, self.data_seed)
+                try:
+                    store = Store.open(path)
+                    complete = store.units_done == plan.unit_count and store.config == json.loads(json.dumps(plan.config))
+                except StoreError:
+                    store, complete = None, False
+                if store is not None:  # a foreign store here would otherwise be resumed or scored
+                    require_store(store, plan.generator, needed_by, whole=False)
+                if not complete:
+                    store = generate.run(plan, path, mode="resume" if path.exists() else "create", progress=self.progress)
+                require_store(store, plan.generator, needed_by)
+                self._sources[panel] = "generated"
+            self._check_world(panel, store)
             self._stores[panel] = store
         return self._stores[panel]
+
+    def data_provenance(self) -> dict[str, dict[str, Any]]:
+        """Every store this run opened: path, content hash, made here or the user's, its scale and seed."""
+        return {n: {"path": str(s.path), "content_hash": s.content_hash, "source": self._sources.get(n, "generated"),
+                    "generator": s.meta.get("generator", ""), "scale": s.config.get("scale"),
+                    "seed": s.config.get("seed")} for n, s in self._stores.items()}
 
     @property
     def decision_epochs(self) -> int | None:
@@ -88,8 +192,6 @@ class RunContext:
 
     def mpm_default_path(self) -> Path:
         """data/mpm.zarr at paper scale (the GPU collection, docs/mpm.md), else runs/data/<scale>/mpm-seed0.zarr."""
-        from pbbench.leaderboard import REPO
-
         return REPO / "data" / "mpm.zarr" if self.scale == "paper" else self.root / "data" / self.scale / "mpm-seed0.zarr"
 
     def mpm_store(self) -> Store:
@@ -98,14 +200,18 @@ class RunContext:
         A partial collection (a GPU window's, docs/mpm.md) is scored too; its tables go under
         runs/, never to leaderboards/ (``tables.run``)."""
         if "mpm" not in self._stores:
-            from pbdata.errors import StoreError
-
-            path = Path(self.mpm_path) if self.mpm_path is not None else self.mpm_default_path()
-            if not path.exists():
-                raise StoreError(f"{path}: no MPM store; make one with `pbdata generate mpm --scale {self.scale} "
-                                 f"--out {path}` (paper scale on a GPU, docs/mpm.md) or pass --mpm-store PATH")
-            store = Store.open(path)
-            require_store(store, "mpm/", "table4, table7, table8 and table9", whole=False)
+            needed_by = "table4, table7, table8 and table9"
+            user = self.user_path("mpm")
+            if user is not None:
+                store = self._open_user("mpm", user, "mpm/", needed_by, whole=False)
+            else:
+                path = self.mpm_default_path()
+                if not path.exists():
+                    raise RunError(f"{path}: no MPM store; make one with {_make_hint('mpm', self.scale, path)} "
+                                   "or pass --store mpm=PATH")
+                store = Store.open(path)
+                require_store(store, "mpm/", needed_by, whole=False)
+                self._sources["mpm"] = "default"
             self._stores["mpm"] = store
         return self._stores["mpm"]
 
@@ -113,20 +219,15 @@ class RunContext:
     """Segments of the simulated-scanner set per scale (paper: 60 segments, split 32 / 8 / 20 as in App. D)."""
 
     def real_store(self) -> Store:
-        """table5's store: ``real_path`` if given (a `pbdata import-scans` store), else the simulated-scanner
-        set: the first ``REAL_SEGMENTS`` sequential MiniSlope episodes rendered by `pbdata render-scans`
-        (seed ``data_seed``) and imported, under ``runs/data/<scale>/`` (built once, then reused)."""
-        if "real" not in self._stores:
-            if self.real_path is not None:
-                path = Path(self.real_path)
-                if not path.exists():
-                    raise PbdataError(f"--data {path}: no such store; make one with `pbdata import-scans SCANS_DIR "
-                                      f"--out {path}` (docs/scans.md)")
-                store = Store.open(path)
-                require_store(store, "scans", "table5")
+        """table5's store: the user's scan store if given (`pbdata import-scans`; `--store scans=PATH` or
+        ``<data_dir>/scans.zarr``), else the simulated-scanner set: the first ``REAL_SEGMENTS`` sequential
+        MiniSlope episodes rendered by `pbdata render-scans` (seed ``data_seed``) and imported, under
+        ``runs/data/<scale>/`` (built once, then reused)."""
+        if "scans" not in self._stores:
+            user = self.user_path("scans")
+            if user is not None:
+                store = self._open_user("scans", user, "scans", "table5")
             else:
-                from pbdata.loaders.scans import importer, render
-
                 base = self.root / "data" / self.scale / f"scans-seed{self.data_seed}"
                 path = base.with_suffix(".zarr")
                 try:
@@ -142,24 +243,35 @@ class RunContext:
                     store = importer.import_scans(base, path, mode="resume" if path.exists() else "create",
                                                   progress=self.progress)
                 require_store(store, "scans", "table5")
-            self._stores["real"] = store
-        return self._stores["real"]
+                self._sources["scans"] = "generated"
+            self._stores["scans"] = store
+        return self._stores["scans"]
 
     def real_description(self) -> str:
         """What table5's data are, in words, for its leaderboard title."""
         store = self.real_store()
-        if self.real_path is not None:
-            return f"the scan store {Path(self.real_path).name} (`pbdata import-scans`, hash {store.content_hash[:16]})"
+        if self._sources["scans"] == "user":
+            return f"the scan store {Path(store.path).name} (`pbdata import-scans`, hash {store.content_hash[:16]})"
         return (f"SIMULATED scans, not field data: {self.REAL_SEGMENTS[self.scale]} MiniSlope sequential episodes "
                 f"rendered by `pbdata render-scans` (range noise, dropout, occlusion, registration error) and "
                 f"imported (hash {store.content_hash[:16]})")
 
     def records(self, panel: str, split: str, targets_only: bool = True) -> np.ndarray:
-        """Record numbers of ``split``; for matched panels only the group targets."""
-        idx = self.store(panel).index()
+        """Record numbers of ``split``; for matched panels only the group targets.
+
+        An empty selection is an error: a table scored on no targets would report nothing real."""
+        store = self.store(panel)
+        idx = store.index()
+        if "split" not in idx:
+            raise RunError(f"{store.path} ({panel}): no split column; the tables read train/val splits, so pass a "
+                           f"store made by {_make_hint(panel, self.scale, store.path)}")
         keep = idx["split"] == split
         if targets_only and (idx["matched_group"] >= 0).any():
             keep &= idx["matched_group"] >= 0
+        if not keep.any():
+            present = sorted(set(idx["split"].astype(str)) - {""})
+            raise RunError(f"{store.path} ({panel}): no {split!r} targets (splits present: {', '.join(present) or 'none'}); "
+                           f"the tables need {split!r}: make the store with {_make_hint(panel, self.scale, store.path)}")
         return idx.index[keep].to_numpy()
 
     # ------------------------------------------------------------ training
@@ -206,10 +318,6 @@ class RunContext:
         tmp.write_text(json.dumps(result, default=float))
         tmp.replace(path)
         return result
-
-
-class RunError(PbdataError):
-    """A run's flags cannot be honoured here (e.g. a device this machine lacks); printed as one line."""
 
 
 def device_key(device: str) -> str:

@@ -85,7 +85,7 @@ def output_dir(scale: str) -> Path:
 
 
 INTERVAL_NOTE = ("95% CI: two-sided Student-t interval of the mean over the row's n independent units ({methods}). "
-                 "Seeds vary model initialisation and training order on fixed data (data seed 0), so a seed interval "
+                 "Seeds vary model initialisation and training order on fixed data (the provenance names each store), so a seed interval "
                  "covers training variability on this evaluation set, not a resampling of its groups.")
 
 

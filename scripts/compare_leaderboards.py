@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Compare leaderboards made on a GPU with the committed CPU ones, row by row (issue 18, point 6).
+"""Compare leaderboards made on a GPU with the committed CPU ones, row by row (GPU numbers are not bit-reproducible, docs/benchmark.md).
 
 Usage: python scripts/compare_leaderboards.py GPU_DIR [CPU_DIR]   (CPU_DIR default: leaderboards)
 

@@ -1,4 +1,4 @@
-"""Every command in README.md and docs/*.md runs (issue 6): bash lines one by one, python blocks
+"""Every command in README.md and docs/*.md runs: bash lines one by one, python blocks
 as scripts, in one temporary folder (quickstart first, since later docs use its store), with
 PBBENCH_RUNS pointing there. Lines marked "(not run in tests: <reason>)" are skipped; the
 README's set-up (venv, pip) is what .ci/run itself does, and its test command is this run."""

@@ -5,8 +5,9 @@ import csv
 import numpy as np
 import pytest
 
-from pbbench import tables
+from pbbench import runner
 from pbbench.protocols import metrics, onestep
+from pbbench.tables import minislope
 
 GROUPS, MEMBERS = 6, 4
 
@@ -120,11 +121,11 @@ def test_dh_pools_cells_valid_in_every_member_only():
 def test_tables_report_within_group_rows_with_a_note(tmp_path_factory, name):
     """table1 (per model) and table2 (per arm) at smoke scale report R^2 within for V, F, dH and J_within
     beside every existing row, and the markdown explains them."""
-    root = tmp_path_factory.getbasetemp() / "bench"  # test_tables.py's root: the models train once per session
-    (md,) = tables.run(name, scale="smoke", seeds=1, progress=False, root=root)
+    root = tmp_path_factory.getbasetemp() / "bench"  # test_runner.py's root: the models train once per session
+    (md,) = runner.run(name, scale="smoke", seeds=1, progress=False, root=root)
     rows = {(r["group"], r["metric"]): r for r in csv.DictReader(open(md.with_suffix(".csv")))}
-    labels = tables.MODEL_LABELS.values() if name == "table1" else tables.PAPER_TABLE2
-    existing = ("J1", "J1:5", "regret", "top1", "pairwise") if name == "table1" else tables.TABLE2_METRICS
+    labels = minislope.MODEL_LABELS.values() if name == "table1" else minislope.PAPER_TABLE2
+    existing = ("J1", "J1:5", "regret", "top1", "pairwise") if name == "table1" else minislope.TABLE2_METRICS
     for label in labels:
         for m in (*existing, *onestep.WITHIN_GROUP_METRICS):
             assert (label, m) in rows

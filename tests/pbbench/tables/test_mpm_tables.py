@@ -11,7 +11,7 @@ import pytest
 import torch
 from conftest import HIDDEN, make_record
 
-from pbbench import tables
+from pbbench import runner
 from pbbench.data import to_torch
 from pbbench.protocols import mpm
 from pbdata.dataset import TransitionView
@@ -52,7 +52,7 @@ def root(tmp_path_factory):
 
 @pytest.mark.parametrize("name", ["table4", "table7", "table8", "table9"])
 def test_mpm_tables_end_to_end(mpm_path, root, name):
-    md = tables.run(name, scale="smoke", progress=False, root=root, mpm_store=mpm_path)[0]
+    md = runner.run(name, scale="smoke", progress=False, root=root, stores={"mpm": mpm_path})[0]
     rows = {(r["group"], r["metric"]): r for r in csv.DictReader(open(md.with_suffix(".csv")))}
     conditions = {"table9": ("Local", "In-view history", "Recent three")}.get(
         name, ("Local", "Fixed first three", "Recent three"))
@@ -62,7 +62,7 @@ def test_mpm_tables_end_to_end(mpm_path, root, name):
         for m in ("height_mm", "V_l", "F_kn"):
             assert np.isfinite(float(rows[(c, m)]["ours"])), (c, m)
     assert '"mpm"' in md.read_text() and '"mpm_collection"' in md.read_text()
-    if name == "table7":  # the per-material bars (issue 6) come with it
+    if name == "table7":  # the per-material bar figure comes with it
         from PIL import Image
 
         png = root / "smoke" / "figures" / "fig_mpm_materials.png"
@@ -76,7 +76,7 @@ def test_missing_mpm_store_is_a_one_line_error(tmp_path):
 
     r = subprocess.run([sys.executable, "-m", "pbbench.cli", "run", "table4", "--mpm-store", str(tmp_path / "no.zarr")],
                        capture_output=True, text=True)
-    assert r.returncode == 1
+    assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "no MPM store" in lines[0] and "pbdata generate mpm" in lines[0]
 
@@ -91,7 +91,7 @@ def _pbbench(*args, runs):
 
 
 def test_a_store_of_another_generator_is_refused(tmp_path):
-    """table4 on a MiniSlope store is one line naming both generators and the fix, exit 1, nothing written."""
+    """table4 on a MiniSlope store is one line naming both generators and the fix, exit 2, nothing written."""
     rng = np.random.default_rng(0)
     path = tmp_path / "rollout.zarr"
     with Store.create(path, generator="minislope/rollout", config={}, hidden_fields=HIDDEN) as s:
@@ -99,7 +99,7 @@ def test_a_store_of_another_generator_is_refused(tmp_path):
     runs = tmp_path / "runs"
     for name in ("table4", "table7", "table8", "table9"):
         r = _pbbench("run", name, "--mpm-store", str(path), "--no-progress", runs=runs)
-        assert r.returncode == 1
+        assert r.returncode == 2
         (line,) = r.stderr.strip().splitlines()
         assert "generator 'minislope/rollout', not mpm/*" in line and "pbdata generate mpm" in line
     assert not runs.exists()
@@ -113,7 +113,7 @@ def test_a_partial_mpm_store_is_scored_under_runs_never_in_leaderboards(tmp_path
     import pandas as pd
 
     from pbbench import leaderboard as lb
-    from pbbench import mpm_tables
+    from pbbench.tables import mpm as mpm_tables
 
     rng = np.random.default_rng(0)
     path = tmp_path / "partial.zarr"
@@ -128,7 +128,7 @@ def test_a_partial_mpm_store_is_scored_under_runs_never_in_leaderboards(tmp_path
     monkeypatch.setattr(mpm_tables, "fold_errors", lambda ctx: {0: errors})
     monkeypatch.setattr(lb, "LEADERBOARDS", tmp_path / "leaderboards")
     monkeypatch.setattr(lb, "RUNS", tmp_path / "runs")
-    (md,) = tables.run("table4", scale="paper", seeds=1, progress=False, mpm_store=path)
+    (md,) = runner.run("table4", scale="paper", seeds=1, progress=False, stores={"mpm": path})
     assert md == tmp_path / "runs" / "paper" / "table4.md"
     assert "PARTIAL collection (6 of 8 units)" in md.read_text() and "partial store: 36 records" in md.read_text()
     assert not (tmp_path / "leaderboards").exists()

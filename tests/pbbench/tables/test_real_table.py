@@ -90,7 +90,7 @@ def test_segment_equal_mean_weights_segments_not_targets():
 
 def test_capacity_matched_local_reaches_pilebelief_size():
     from pbbench.models import build_model
-    from pbbench.real_tables import capacity_width
+    from pbbench.tables.real import capacity_width
 
     target = build_model("pilebelief").parameter_counts()["total"]
     w = capacity_width(target)
@@ -99,7 +99,7 @@ def test_capacity_matched_local_reaches_pilebelief_size():
 
 
 def test_table5_end_to_end_on_rendered_scans(tmp_path, store):
-    """render-scans -> import-scans -> `pbbench run table5 --data` at smoke scale: a leaderboard whose
+    """render-scans -> import-scans -> `pbbench run table5 --store scans=` at smoke scale: a leaderboard whose
     provenance names the store and says what data it is."""
     from pbbench import cli
     from pbbench.leaderboard import read_provenance
@@ -115,10 +115,10 @@ def test_table5_end_to_end_on_rendered_scans(tmp_path, store):
 
     os.environ["PBBENCH_RUNS"] = str(runs)
     try:
-        from pbbench import tables
+        from pbbench import runner
 
-        paths = tables.run("table5", scale="smoke", real_data=data, root=runs, progress=False,
-                           command=f"pbbench run table5 --data {data}")
+        paths = runner.run("table5", scale="smoke", stores={"scans": data}, root=runs, progress=False,
+                           command=f"pbbench run table5 --store scans={data}")
     finally:
         del os.environ["PBBENCH_RUNS"]
     md = paths[0]
@@ -129,4 +129,4 @@ def test_table5_end_to_end_on_rendered_scans(tmp_path, store):
     assert set(rows["group"]) >= {"Local", "PileBelief", "Zero history input", "Matched shuffled history",
                                   "Capacity-matched Local"}
     assert np.isfinite(rows["ours"]).all()
-    assert cli.main(["run", "table5", "--data", str(tmp_path / "missing.zarr")]) == 1
+    assert cli.main(["run", "table5", "--store", f"scans={tmp_path / 'missing.zarr'}"]) == 2

@@ -1,23 +1,14 @@
-"""`pbbench run NAME`: each paper table or figure as data -> models -> protocol -> leaderboard.
-
-Entry points only wire parts together; the protocols live in ``pbbench.protocols``.
+"""The MiniSlope recipes: table1-3, table6 and the rollout, decision and persistence studies, each
+data -> models -> protocol -> leaderboard rows; the protocols live in ``pbbench.protocols``.
 """
 
 from __future__ import annotations
 
-import json
-import time
-from collections.abc import Callable, Sequence
-from pathlib import Path
-
 import numpy as np
 
-from pbbench import claims
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
-from pbbench.mpm_tables import MPM_TABLES
 from pbbench.protocols import decision, onestep, rollout
-from pbbench.real_tables import REAL_TABLES
 
 MODEL_LABELS = {"local": "Local", "convgru": "ConvGRU", "transformer": "History Transformer",
                 "pilebelief": "PileBelief"}
@@ -356,143 +347,3 @@ def fig_persistence(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     return rows, {"datasets": {"sequential": seq.content_hash, "revisit": rev.content_hash},
                   "title": "Persistence: memory structure, revisit, recursive state (paper Fig. 3, App. C.4)",
                   "figure": ("fig3_persistence", "persistence")}
-
-
-TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {
-    "table1": table1, "table2": table2, "table3": table3, "table6": table6,
-    "fig-rollout": fig_rollout, "fig-decision": fig_decision, "fig-persistence": fig_persistence}
-MINISLOPE_NAMES = tuple(TABLES)
-TABLES.update(MPM_TABLES)  # table4, table7, table8, table9 (Newton/MPM)
-TABLES.update(REAL_TABLES)  # table5 (scan data: --data STORE, else simulated scans)
-FIGURES = ("fig-ambiguity", "fig-terrain")
-NAMES = tuple(TABLES) + FIGURES + ("signal", "claims", "all")
-SIGNAL_PANELS = ("ablation", "tiles", "decision", "revisit")
-PAPER_SEEDS = 5
-"""Training seeds of a paper-scale run: the t interval over n seeds needs n - 1 >= 4 to be usable."""
-
-
-def figure(name: str, ctx: RunContext, command: str) -> list[Path]:
-    """Data figures: the ambiguity pair (Fig. 1) and a terrain transition (Fig. 5b style)."""
-    from pbbench import figures
-
-    out = lb.output_dir(ctx.scale) if ctx.root == lb.RUNS else ctx.root / ctx.scale
-    out = out / "figures"
-    if name == "fig-ambiguity":
-        return figures.ambiguity(ctx.store("ambiguity"), out / "fig1_ambiguity", command)
-    return figures.terrain_transition(ctx.store("sequential"), out / "fig5b_terrain_transition", command)
-
-
-def signal(ctx: RunContext, command: str, commit: str) -> Path:
-    """The signal report of every matched panel at this scale (``pbdata.generators.minislope.signal``):
-    ``signal.md`` and ``signal.json`` with provenance, beside the leaderboards."""
-    from pbdata.generators.minislope import signal as sig
-
-    out = lb.output_dir(ctx.scale) if ctx.root == lb.RUNS else ctx.root / ctx.scale
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.time()
-    reports = {p: sig.signal_report(ctx.store(p)) for p in SIGNAL_PANELS}
-    prov = lb.provenance(command, {p: ctx.store(p).content_hash for p in SIGNAL_PANELS}, {"scale": ctx.scale}, (),
-                         "cpu", time.time() - t0, ctx.scale, title="Signal in the MiniSlope matched panels", commit=commit)
-    parts = ["# Signal in the MiniSlope matched panels", "", sig.__doc__.split("\n\n", 1)[1].strip(), ""]
-    parts += [sig.format_report(r, f"{p} (data seed {ctx.data_seed})", gated=p != "revisit") for p, r in reports.items()]
-    parts += ["## Provenance", "", "```json", json.dumps(prov, indent=2), "```", ""]
-    md = out / "signal.md"
-    tmp = md.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(parts))
-    (out / "signal.json").write_text(json.dumps({"reports": reports,
-                                                 "gates": {p: sig.gates(r) for p, r in reports.items() if p != "revisit"},
-                                                 "provenance": prov}, indent=1, default=float))
-    tmp.replace(md)
-    return md
-
-
-# Independent work of `run --jobs`: each group trains its own checkpoints (no two groups share a
-# checkpoint key), in dependency order within the group; the panels each group reads.
-JOB_GROUPS = {  # longest first, so the last task is a short one
-    "revisit": (("table3", "fig-persistence"), ("revisit", "sequential")),
-    "tiles": (("table1", "table2", "fig-rollout", "fig-decision"), ("tiles", "rollout", "decision")),
-    "ablation": (("table6",), ("ablation",)),
-}
-
-
-def _job(task: tuple) -> tuple[str, int, float]:
-    """Worker of ``run --jobs``: compute (and cache) one group's tables for one seed."""
-    group, seed, scale, device, root = task
-    t0 = time.time()
-    ctx = RunContext(scale=scale, seeds=(seed,), device=device, progress=False, root=root)
-    for n in JOB_GROUPS[group][0]:
-        TABLES[n](ctx)
-    return group, seed, time.time() - t0
-
-
-def _parallel(names: Sequence[str], ctx: RunContext, jobs: int) -> dict:
-    """Fill the result and checkpoint caches of ``names`` with ``jobs`` processes, one task per
-    (group, seed); datasets are generated first, here, since a store has one writer."""
-    import multiprocessing
-
-    groups = [g for g, (members, _) in JOB_GROUPS.items() if set(members) & set(names)]
-    for g in groups:
-        for panel in JOB_GROUPS[g][1]:
-            ctx.store(panel)
-    tasks = [(g, s, ctx.scale, ctx.device, ctx.root) for g in groups for s in ctx.seeds]  # group-major: longest first
-    if not tasks:  # e.g. the MPM tables: one process
-        return {}
-    # spawn: a forked torch process may deadlock in its thread pools
-    with multiprocessing.get_context("spawn").Pool(min(jobs, len(tasks))) as pool:
-        done = pool.map(_job, tasks, chunksize=1)
-    return {f"{g}/seed{s}": round(t, 1) for g, s, t in done}
-
-
-def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str = "cpu", progress: bool = True,
-        command: str | None = None, root: Path | None = None, jobs: int = 1,
-        mpm_store: Path | None = None, real_data: Path | None = None) -> list[Path]:
-    """Run one table (or ``all``) and write its leaderboard; return the written paths.
-
-    jobs > 1 trains and evaluates the (group, seed) tasks of ``JOB_GROUPS`` in that many
-    processes first; the tables are then assembled from the caches, and their provenance
-    gives the workers' wall times and the whole invocation's.
-    """
-    # `all` is the MiniSlope set; the MPM tables need the GPU collection and table5 scan data: they run by name
-    names: Sequence[str] = ("signal",) + MINISLOPE_NAMES + FIGURES + ("claims",) if name == "all" else (name,)
-    n_seeds = seeds if seeds is not None else (PAPER_SEEDS if scale == "paper" else 1)
-    kw = {"root": root} if root is not None else {}
-    ctx = RunContext(scale=scale, seeds=tuple(range(n_seeds)), device=device, progress=progress, mpm_path=mpm_store,
-                     real_path=real_data, **kw)
-    commit = lb.git_commit()  # the code that does the work, not whatever HEAD is when it ends
-    t_start = time.time()
-    workers = _parallel(names, ctx, jobs) if jobs > 1 else None
-    paths = []
-    for n in names:
-        if n == "signal":
-            paths.append(signal(ctx, command or f"pbbench run signal --scale {scale}", commit))
-            continue
-        if n == "claims":  # from the leaderboards just written (or committed) at this scale
-            out = lb.output_dir(scale) if root is None else Path(root) / scale
-            paths.append(claims.write(out, command or f"pbbench run claims --scale {scale}"))
-            continue
-        if n in FIGURES:
-            paths += figure(n, ctx, command or f"pbbench run {n} --scale {scale}")
-            continue
-        t0 = time.time()
-        rows, meta = TABLES[n](ctx)
-        prov = lb.provenance(command or f"pbbench run {n} --scale {scale} --seeds {n_seeds} --device {device}",
-                             meta["datasets"], meta.get("config", {"train": ctx.train_config(0).to_dict(), "scale": scale}),
-                             ctx.seeds, device, time.time() - t0, scale, title=meta["title"], commit=commit)
-        prov["invocation_wall_time_s"] = round(time.time() - t_start, 2)
-        for extra in ("mpm_collection", "real_data"):
-            if extra in meta:
-                prov[extra] = meta[extra]
-        if workers is not None:
-            prov["jobs"] = jobs
-            prov["worker_wall_time_s"] = {k: v for k, v in workers.items() if n in JOB_GROUPS[k.split("/")[0]][0]}
-        out_dir = None if root is None else Path(root) / scale
-        if meta.get("mpm_collection", {}).get("partial") and out_dir is None:
-            out_dir = lb.RUNS / scale  # a partial MPM collection is never a leaderboard
-        paths.append(lb.write(n, rows, prov, scale, out_dir))
-        if "figure" in meta:  # figures drawn from the leaderboard rows just written
-            from pbbench import figures
-
-            stem, draw = meta["figure"]
-            fig_dir = (lb.output_dir(scale) if out_dir is None else out_dir) / "figures"
-            paths += getattr(figures, draw)(rows, fig_dir / stem, prov["command"])
-    return paths

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from pbbench import leaderboard as lb
-from pbbench import tables
+from pbbench import runner, tables
+from pbbench.tables import minislope
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +22,7 @@ def test_table1_smoke_end_to_end(tmp_root):
     """table1 generates its panels, trains four models, evaluates J1, J1:5 and regret, writes md+csv
     with provenance under the run root (not leaderboards/), and a re-run reuses the cached results."""
     before = {p.name for p in lb.LEADERBOARDS.glob("*")} if lb.LEADERBOARDS.exists() else set()
-    (md,) = tables.run("table1", scale="smoke", progress=False, root=tmp_root)
+    (md,) = runner.run("table1", scale="smoke", progress=False, root=tmp_root)
     assert md.parent == tmp_root / "smoke"
     rows = list(csv.DictReader(open(md.with_suffix(".csv"))))
     got = {(r["group"], r["metric"]) for r in rows}
@@ -39,7 +40,17 @@ def test_unknown_table_lists_valid_names():
     """An unknown name is a one-line error listing the valid ones, exit 2."""
     r = subprocess.run([sys.executable, "-m", "pbbench.cli", "run", "table99"], capture_output=True, text=True)
     assert r.returncode == 2
-    assert r.stderr.strip().splitlines() == [f"pbbench: error: unknown table 'table99'; valid: {', '.join(tables.NAMES)}"]
+    assert r.stderr.strip().splitlines() == [
+        f"pbbench: error: unknown table 'table99'; valid: {', '.join(tables.NAMES)} (`pbbench run --list`)"]
+
+
+def test_run_list_names_every_table_and_a_missing_name_is_one_line():
+    """`pbbench run --list` prints one line per name (what it reproduces, which stores); no name is exit 2."""
+    r = subprocess.run([sys.executable, "-m", "pbbench.cli", "run", "--list"], capture_output=True, text=True)
+    assert r.returncode == 0
+    assert [line.split()[0] for line in r.stdout.splitlines()] == list(tables.NAMES)
+    r = subprocess.run([sys.executable, "-m", "pbbench.cli", "run"], capture_output=True, text=True)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--list" in r.stderr
 
 
 def test_perf_mpm_rejects_a_bad_scoop_count_before_simulating():
@@ -63,10 +74,10 @@ def test_perf_refuses_a_flag_of_another_target(target, flag):
 
 def test_table2_smoke_interventions_and_tile_counts(tmp_root):
     """table2 reports every intervention row with all six outputs, and the tiles the reads touch."""
-    (md,) = tables.run("table2", scale="smoke", progress=False, root=tmp_root)
+    (md,) = runner.run("table2", scale="smoke", progress=False, root=tmp_root)
     rows = {(r["group"], r["metric"]): r for r in csv.DictReader(open(md.with_suffix(".csv")))}
-    for arm in tables.PAPER_TABLE2:
-        for m in tables.TABLE2_METRICS:
+    for arm in minislope.PAPER_TABLE2:
+        for m in minislope.TABLE2_METRICS:
             assert (arm, m) in rows
     sparse = float(rows[("PileBelief", "tiles_read_sparse")]["ours"])
     dense = float(rows[("Response + dense", "tiles_read_dense")]["ours"])
@@ -78,7 +89,7 @@ def test_figure_commands_write_images(tmp_root, name, stem):
     """Each figure command writes a non-empty PNG of the expected size, a PDF, and its command."""
     from PIL import Image
 
-    paths = tables.run(name, scale="smoke", progress=False, root=tmp_root)
+    paths = runner.run(name, scale="smoke", progress=False, root=tmp_root)
     png = tmp_root / "smoke" / "figures" / f"{stem}.png"
     assert png in paths and png.stat().st_size > 10_000
     w, h = Image.open(png).size
@@ -89,22 +100,22 @@ def test_figure_commands_write_images(tmp_root, name, stem):
 
 def test_table3_smoke_revisit_zero_vs_correct_memory(tmp_root):
     """table3 reports zero and correct memory at gaps 1 and 20 on the same revisit targets."""
-    (md,) = tables.run("table3", scale="smoke", progress=False, root=tmp_root)
+    (md,) = runner.run("table3", scale="smoke", progress=False, root=tmp_root)
     rows = {(r["group"], r["metric"]): float(r["ours"]) for r in csv.DictReader(open(md.with_suffix(".csv")))}
-    assert set(rows) == {(a, f"height_mm_gap{g}") for a in tables.PAPER_TABLE3 for g in (1, 20)}
+    assert set(rows) == {(a, f"height_mm_gap{g}") for a in minislope.PAPER_TABLE3 for g in (1, 20)}
     assert all(v > 0 for v in rows.values())
 
 
 def test_table6_smoke_information_ablation_arms(tmp_root):
     """table6 trains the six cumulative arms and reports J and the MAEs of each, beside the paper's."""
-    (md,) = tables.run("table6", scale="smoke", progress=False, root=tmp_root)
+    (md,) = runner.run("table6", scale="smoke", progress=False, root=tmp_root)
     rows = {(r["group"], r["metric"]): r for r in csv.DictReader(open(md.with_suffix(".csv")))}
     from pbbench.models.ablation import ARM_LABELS
 
     for arm, label in ARM_LABELS.items():
-        for j, m in enumerate(tables.TABLE6_METRICS):
+        for j, m in enumerate(minislope.TABLE6_METRICS):
             assert float(rows[(label, m)]["ours"]) > 0
-            assert float(rows[(label, m)]["paper"]) == tables.PAPER_TABLE6[arm][j]
+            assert float(rows[(label, m)]["paper"]) == minislope.PAPER_TABLE6[arm][j]
 
 
 @pytest.mark.parametrize("name, stem, groups", [
@@ -117,7 +128,7 @@ def test_result_figures_write_leaderboard_and_images(tmp_root, name, stem, group
     """Each result figure writes its rows (md + csv with provenance) and a PNG/PDF of them."""
     from PIL import Image
 
-    paths = tables.run(name, scale="smoke", progress=False, root=tmp_root)
+    paths = runner.run(name, scale="smoke", progress=False, root=tmp_root)
     md = tmp_root / "smoke" / f"{name}.md"
     assert md in paths
     rows = {(r["group"], r["metric"]): r for r in csv.DictReader(open(md.with_suffix(".csv")))}
@@ -138,8 +149,8 @@ def test_result_figures_write_leaderboard_and_images(tmp_root, name, stem, group
 
 def test_jobs_give_the_same_results_as_a_serial_run(tmp_path):
     """--jobs 2 (spawned workers per group and seed) assembles the same numbers as one process."""
-    serial = tables.run("table3", scale="smoke", seeds=2, progress=False, root=tmp_path / "serial")[0]
-    parallel = tables.run("table3", scale="smoke", seeds=2, progress=False, root=tmp_path / "jobs", jobs=2)[0]
+    serial = runner.run("table3", scale="smoke", seeds=2, progress=False, root=tmp_path / "serial")[0]
+    parallel = runner.run("table3", scale="smoke", seeds=2, progress=False, root=tmp_path / "jobs", jobs=2)[0]
     a = [(r["group"], r["metric"], r["ours"]) for r in csv.DictReader(open(serial.with_suffix(".csv")))]
     b = [(r["group"], r["metric"], r["ours"]) for r in csv.DictReader(open(parallel.with_suffix(".csv")))]
     assert a == b
@@ -169,7 +180,7 @@ def test_a_device_this_machine_lacks_is_one_line_and_writes_nothing(tmp_path, de
     runs = tmp_path / "runs"
     r = subprocess.run([sys.executable, "-m", "pbbench.cli", "run", "table1", "--device", device, "--no-progress"],
                        capture_output=True, text=True, env=os.environ | {"PBBENCH_RUNS": str(runs)})
-    assert r.returncode == 1
+    assert r.returncode == 2
     (line,) = r.stderr.strip().splitlines()
     assert line.startswith(f"pbbench: error: --device {device}: ") and ("--device cpu" in line or "pick one" in line)
     assert not runs.exists()
