@@ -11,6 +11,9 @@ Typical use::
     window = scan_window_ahead(action.entry_x_m, action.entry_y_m, action.heading_rad, cfg.sensing)
     crop, valid = crop_observation(pre.height_m, window, action.entry_x_m, action.entry_y_m,
                                    action.heading_rad, cfg.sensing)
+
+The relaxation rule alone (``relax.relax``, ``relax.relax_batch``, the numpy reference) is in the
+``relax`` submodule, its torch twin in ``relax_torch``.
 """
 
 from pbdata.generators.minislope.config import (
@@ -24,19 +27,15 @@ from pbdata.generators.minislope.config import (
     WorldConfig,
 )
 from pbdata.generators.minislope.physics import (
-    QUANTUM_M,
     Action,
-    RelaxStats,
     ScoopLedger,
     ScoopResult,
     bucket_capacity_m3,
-    max_excess_m,
-    relax,
-    relax_numpy_reference,
     sample_action,
     scoop,
     settle,
 )
+from pbdata.generators.minislope.relax import QUANTUM_M, RelaxStats
 from pbdata.generators.minislope.sensing import (
     ScanWindow,
     action_to_world,
@@ -86,9 +85,6 @@ __all__ = [
     "crop_to_world_cells",
     "hidden_params",
     "make_world",
-    "max_excess_m",
-    "relax",
-    "relax_numpy_reference",
     "render_geometry",
     "sample_action",
     "sample_geometry",

@@ -45,6 +45,7 @@ import numpy as np
 
 from pbdata.generators.minislope import physics as P
 from pbdata.generators.minislope.config import MiniSlopeConfig
+from pbdata.generators.minislope.relax import RelaxStats, relax, relax_batch, relax_numpy_reference
 from pbdata.generators.minislope.world import World, make_world
 
 Episodes = list[tuple[World, list[P.Action]]]
@@ -81,7 +82,7 @@ def _relax_bulk_once(cfg: MiniSlopeConfig, h0: np.ndarray, s: np.ndarray) -> tup
     rc = cfg.relax
     h = h0.copy()
     t = time.perf_counter()
-    st = P.relax(h, s, 35.0, cfg.world.cell_size_m, None, rc.flux_gain, rc.tol_m, rc.max_sweeps, cfg.world.floor_m)
+    st = relax(h, s, 35.0, cfg.world.cell_size_m, None, rc.flux_gain, rc.tol_m, rc.max_sweeps, cfg.world.floor_m)
     return st.cell_updates, time.perf_counter() - t
 
 
@@ -90,7 +91,7 @@ def _relax_batch_once(cfg: MiniSlopeConfig, h0: np.ndarray, s: np.ndarray) -> tu
     rc = cfg.relax
     h = h0.copy()
     t = time.perf_counter()
-    st = P.relax_batch(h, s, 35.0, cfg.world.cell_size_m, None, rc.flux_gain, rc.tol_m, rc.max_sweeps,
+    st = relax_batch(h, s, 35.0, cfg.world.cell_size_m, None, rc.flux_gain, rc.tol_m, rc.max_sweeps,
                        cfg.world.floor_m)
     return sum(x.cell_updates for x in st), time.perf_counter() - t
 
@@ -223,7 +224,7 @@ def measure_torch(cfg: MiniSlopeConfig, device: str, batch: int, seconds: float,
     s_t = torch.tensor(s, device=device)
     dev = torch.device(device)
 
-    def once() -> tuple[int, float, torch.Tensor, list[P.RelaxStats]]:
+    def once() -> tuple[int, float, torch.Tensor, list[RelaxStats]]:
         h = torch.tensor(h0, device=device)
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
@@ -235,7 +236,7 @@ def measure_torch(cfg: MiniSlopeConfig, device: str, batch: int, seconds: float,
 
     _, _, h_t, st_t = once()  # warm; checked against the compiled kernel below
     h_ref = h0.copy()
-    st_ref = P.relax_batch(h_ref, s, 35.0, cell, None, rc.flux_gain, rc.tol_m, rc.max_sweeps, cfg.world.floor_m)
+    st_ref = relax_batch(h_ref, s, 35.0, cell, None, rc.flux_gain, rc.tol_m, rc.max_sweeps, cfg.world.floor_m)
     equal = bool(np.array_equal(h_t.cpu().numpy(), h_ref)) and st_t == st_ref
     rates = _repeat(seconds, lambda: once()[:2])
     return {
@@ -268,7 +269,7 @@ def measure(
     episodes = _episodes(cfg, seed, worlds, scoops_per_world)
     sweeps, worst = _check_episodes(cfg, episodes, seed)  # also warms caches and compiled code
     h0, s = _bulk_field(cfg, seed)
-    st_bulk = P.relax(h0.copy(), s, 35.0, cfg.world.cell_size_m, None, cfg.relax.flux_gain, cfg.relax.tol_m,
+    st_bulk = relax(h0.copy(), s, 35.0, cfg.world.cell_size_m, None, cfg.relax.flux_gain, cfg.relax.tol_m,
                       cfg.relax.max_sweeps, cfg.world.floor_m)
     fields = [_bulk_field(cfg, seed + 1 + b) for b in range(batch)]
     hb, sb = np.stack([f[0] for f in fields]), np.stack([f[1] for f in fields])
@@ -287,7 +288,7 @@ def measure(
     ceiling64 = max(_repeat(min(seconds, 1.0), lambda: _memcpy_once(dst64, src64), min_runs=5))
     h = h0.copy()
     t = time.perf_counter()
-    st, _ = P.relax_numpy_reference(h, s, 35.0, cfg.world.cell_size_m, None, cfg.relax.flux_gain, cfg.relax.tol_m,
+    st, _ = relax_numpy_reference(h, s, 35.0, cfg.world.cell_size_m, None, cfg.relax.flux_gain, cfg.relax.tol_m,
                                     20, cfg.world.floor_m)
     numpy_rate = st.cell_updates / (time.perf_counter() - t)
     seq = _repeat(seconds, lambda: _sequential_once(cfg, episodes, seed + 1))

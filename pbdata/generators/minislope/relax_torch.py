@@ -1,6 +1,6 @@
 """Batched MiniSlope relaxation in torch: B worlds (B, N, M) at once, on any torch device.
 
-The same fixed-point rule as the compiled kernel (``physics._relax_kernel``): heights quantized
+The same fixed-point rule as the compiled kernel (``relax._relax_kernel``): heights quantized
 to int32 multiples of ``QUANTUM_M`` above each world's floor, four disjoint edge classes in
 symmetric order, only edges with both cells in the world's box, the box re-fitted every sweep
 to the cells whose height changed plus one, the open boundary drained after the classes, and
@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from pbdata.generators.minislope.physics import (
+from pbdata.generators.minislope.relax import (
     _LIMIT_Q,
     _PER_M,
     QUANTUM_M,
@@ -29,7 +29,7 @@ from pbdata.generators.minislope.physics import (
 
 def _flux(ex: torch.Tensor, mov: torch.Tensor, half_gain: float | None, tol: int) -> torch.Tensor:
     """Whole-quanta flux of an excess drop ``ex`` (int32), at most ``mov``; 0 where ex <= tol
-    (``physics._flux_quanta``: a shift at gain 1, else a float32 product)."""
+    (``relax._flux_quanta``: a shift at gain 1, else a float32 product)."""
     if half_gain is None:
         g = ex >> 1
     else:

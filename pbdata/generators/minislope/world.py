@@ -31,7 +31,8 @@ import numpy as np
 
 from pbdata.generators import portable_math
 from pbdata.generators.minislope.config import MiniSlopeConfig
-from pbdata.generators.minislope.physics import GRAVITY_MPS2, RelaxStats, relax, settle
+from pbdata.generators.minislope.physics import GRAVITY_MPS2, settle
+from pbdata.generators.minislope.relax import RelaxStats, relax
 
 
 @dataclasses.dataclass(frozen=True)

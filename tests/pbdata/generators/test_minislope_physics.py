@@ -19,14 +19,11 @@ from pbdata.generators.minislope import (
     crop_to_world_cells,
     hidden_params,
     make_world,
-    max_excess_m,
-    relax,
-    relax_numpy_reference,
     sample_action,
     scoop,
     world_to_crop_index,
 )
-from pbdata.generators.minislope.physics import RelaxStats
+from pbdata.generators.minislope.relax import RelaxStats, max_excess_m, relax, relax_batch, relax_numpy_reference
 from pbdata.generators.minislope.world import Material
 
 CFG = MiniSlopeConfig()
@@ -181,7 +178,6 @@ def test_relaxation_moves_whole_quanta_and_conserves_volume():
 
 def test_relax_batch_equals_separate_relax_calls():
     """The batched (B, N, N) kernel (numba threads over the batch) gives each world what ``relax`` gives it alone."""
-    from pbdata.generators.minislope.physics import relax_batch
 
     rng = np.random.default_rng(4)
     h0 = rng.random((5, 40, 40)) * 2.0
@@ -354,7 +350,6 @@ def test_torch_batched_relaxation_equals_compiled_kernel(gain, floor):
     and stats bit for bit: box starts, an empty box, a partial gain and per-world floors."""
     import torch
 
-    from pbdata.generators.minislope.physics import relax_batch
     from pbdata.generators.minislope.relax_torch import relax_batch_torch
 
     h0, s, repose, boxes = _torch_cases()
@@ -374,7 +369,6 @@ def test_torch_batched_relaxation_on_cuda_equals_compiled_kernel():
 
     if not torch.cuda.is_available():
         pytest.skip("no CUDA device")
-    from pbdata.generators.minislope.physics import relax_batch
     from pbdata.generators.minislope.relax_torch import relax_batch_torch
 
     h0, s, repose, boxes = _torch_cases()
