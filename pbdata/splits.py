@@ -22,6 +22,7 @@ import numpy as np
 import pandas as pd
 
 from pbdata.errors import SchemaError
+from pbdata.schema import OUTCOME_NAMES
 
 GROUP_KEYS = ("source", "scenario", "scene_seed")
 SPLITS = ("train", "dev", "test")
@@ -135,8 +136,6 @@ def history(index: pd.DataFrame, targets: Sequence[int], kind: str, k: int = 3) 
 
 def normalisation_stats(index: pd.DataFrame, train: Sequence[int]) -> dict[str, list[float]]:
     """Outcome mean and std from valid, measured training records only (never dev/test)."""
-    from pbdata.schema import OUTCOME_NAMES
-
     sub = index.loc[np.asarray(train)]
     sub = sub[sub["valid"].astype(bool)]
     mean, std = [], []

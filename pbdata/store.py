@@ -50,7 +50,7 @@ import pandas as pd
 import zarr
 from zarr.codecs import ZstdCodec
 
-from pbdata import environment
+from pbdata import __version__, environment
 from pbdata.errors import SchemaError, StoreError
 from pbdata.schema import (
     FIELD_BY_NAME,
@@ -73,8 +73,6 @@ _MODES = ("create", "resume", "overwrite")
 
 def code_version() -> str:
     """Package version plus the git commit of the source tree when available."""
-    from pbdata import __version__
-
     try:
         sha = subprocess.run(
             ["git", "rev-parse", "--short=12", "HEAD"],

@@ -40,8 +40,10 @@ from typing import Any
 
 import numpy as np
 
+from pbdata.dataset import TransitionView
 from pbdata.errors import PbdataError
 from pbdata.schema import CROP_SHAPE, OUTCOME_NAMES, CropGrid
+from pbdata.store import Store
 
 Predictor = Callable[[Mapping[str, np.ndarray]], tuple[Any, Any]]
 """batch (``pbdata.dataset.TransitionView.batch`` keys) -> (delta_m (B, A, L) [m], outcome (B, 4))."""
@@ -218,8 +220,6 @@ _META = ("episode_id", "source", "scenario", "scene_seed", "material_group", "co
 
 
 def _open(store):
-    from pbdata.store import Store
-
     return store if isinstance(store, Store) else Store.open(store)
 
 
@@ -508,8 +508,6 @@ def record_episode(store, episode: int, out: Path | None, spawn: bool = False, p
     grid, scales, first = store.grid, _scales(cols), int(records[0])
     predicted, imagined = {}, {}
     if predictor is not None:
-        from pbdata.dataset import TransitionView
-
         view = TransitionView(store, records, window=window, k=k)
         predicted = predict_measured(view, predictor)
         imagined = imagine(view, cols, first, predictor, grid)

@@ -49,6 +49,10 @@ import math
 
 import numpy as np
 
+from pbdata.generate import Plan
+from pbdata.generators.minislope import physics, sensing, world
+from pbdata.generators.minislope.config import MiniSlopeConfig
+from pbdata.schema import CANDIDATE_COUNT, CROP_SHAPE, Episode, Record
 from pbdata.utility import utility
 
 PANELS = ("sequential", "ablation", "tiles", "rollout", "decision", "revisit", "ambiguity")
@@ -129,8 +133,6 @@ def sizes(panel: str, scale: str) -> dict[str, int]:
 def hidden_fields(candidates: bool, counterfactual: bool = False) -> dict[str, tuple[str, tuple[int, ...]]]:
     """Hidden-group declaration for a store of these panels (``counterfactual``: the revisit panel's
     ``delta_without_change_m``, the target's terrain change had the earlier disturbance left no hidden trace)."""
-    from pbdata.schema import CANDIDATE_COUNT, CROP_SHAPE
-
     out = {n: ("float64", ()) for n in HIDDEN_SCALARS}
     out |= {n: ("float32", CROP_SHAPE) for n in HIDDEN_CROPS}
     if candidates:
@@ -148,9 +150,6 @@ def material_group(density_kg_m3: float) -> int:
 def plan(panel: str, scale: str = "smoke", seed: int = 0, cfg=None, split_sizes: dict[str, int] | None = None):
     """The generation plan of one panel (module docstring); ``split_sizes`` overrides the
     scale's targets per split (recorded in the config, so resume and hashes stay exact)."""
-    from pbdata.generate import Plan
-    from pbdata.generators.minislope.config import MiniSlopeConfig
-
     if not isinstance(seed, int) or seed < 0:  # numpy seeds the unit generators with non-negative ints
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     cfg = cfg or MiniSlopeConfig()
@@ -216,10 +215,7 @@ class _Builder:
     """Turns unit numbers into episodes; all randomness from the unit's own generator."""
 
     def __init__(self, cfg, panel: str, seed: int):
-        from pbdata.generators.minislope import physics, sensing, world
-
         self.cfg, self.panel, self.seed = cfg, panel, seed
-        self.physics, self.sensing, self.world = physics, sensing, world
 
     # ----------------------------------------------------------------- pieces
     def _rng(self, u: int, *extra: int) -> np.random.Generator:
@@ -230,18 +226,18 @@ class _Builder:
 
     def _window(self, action, rng: np.random.Generator):
         """Square scan window ahead of the entry, jittered by 1 m so sensing moves across the pile."""
-        ahead = self.sensing.scan_window_ahead(action.entry_x_m, action.entry_y_m, action.heading_rad, self.cfg.sensing)
+        ahead = sensing.scan_window_ahead(action.entry_x_m, action.entry_y_m, action.heading_rad, self.cfg.sensing)
         return ahead.shifted(rng.normal(0.0, 1.0), rng.normal(0.0, 1.0))
 
     def _observe(self, w, action, window) -> tuple[np.ndarray, np.ndarray]:
         """(height (A, L) float32, NaN where invalid; valid (A, L) bool)."""
-        return self.sensing.crop_observation(w.height_m, window, action.entry_x_m, action.entry_y_m,
-                                             action.heading_rad, self.cfg.sensing, self.cfg.world.cell_size_m)
+        return sensing.crop_observation(w.height_m, window, action.entry_x_m, action.entry_y_m,
+                                        action.heading_rad, self.cfg.sensing, self.cfg.world.cell_size_m)
 
     def _hidden(self, w, action) -> dict:
         """Pre-action hidden state under the crop (nearest world cell of each sample)."""
-        rows, cols, _ = self.sensing.crop_to_world_cells(action.entry_x_m, action.entry_y_m, action.heading_rad,
-                                                         self.cfg.sensing, w.cell_size_m, w.cell_count)
+        rows, cols, _ = sensing.crop_to_world_cells(action.entry_x_m, action.entry_y_m, action.heading_rad,
+                                                    self.cfg.sensing, w.cell_size_m, w.cell_count)
         m = w.material
         return {
             "repose_deg": m.repose_deg,
@@ -250,7 +246,7 @@ class _Builder:
             "density_kg_m3": m.density_kg_m3,
             "swell": m.swell,
             "failure_height_m": m.failure_height_m,
-            "pocket_runout_m3": self.physics.pocket_runout_m3(w, action, self.cfg),
+            "pocket_runout_m3": physics.pocket_runout_m3(w, action, self.cfg),
             "support_depth_m": w.support_depth_m[rows, cols].astype(np.float32),
             "loosened": w.loosened[rows, cols].astype(np.float32),
             "cutting_kpa_map": w.cutting_kpa[rows, cols].astype(np.float32),
@@ -263,7 +259,7 @@ class _Builder:
         window = window or self._window(action, rng)
         pre_h, pre_v = pre if pre is not None else self._observe(w, action, window)
         hidden = self._hidden(w, action)
-        result = self.physics.scoop(w, action, self.cfg, rng)
+        result = physics.scoop(w, action, self.cfg, rng)
         post_h, post_v = self._observe(w, action, window)
         hidden["bucket_volume_true_m3"] = result.bucket_volume_true_m3
         hidden["peak_force_true_kn"] = result.peak_force_true_kn
@@ -271,8 +267,6 @@ class _Builder:
 
     def _episode(self, episode_id: int, scene_seed: int, scenario: str, split: str, scoops: list[_Scoop],
                  density_kg_m3: float, target_group: int = -1, candidates: list | None = None):
-        from pbdata.schema import Episode, Record
-
         records = []
         for t, s in enumerate(scoops, start=1):
             a = s.action
@@ -313,21 +307,21 @@ class _Builder:
         """``count`` scoops, each entry within ``radius_m`` of ``near_xy`` (or of the previous entry)."""
         out = []
         for _ in range(count):
-            action = self.physics.sample_action(w, self.cfg, rng, near_xy_m=near_xy, near_radius_m=radius_m)
+            action = physics.sample_action(w, self.cfg, rng, near_xy_m=near_xy, near_radius_m=radius_m)
             out.append(self._scoop(w, action, rng))
             near_xy = near_xy or (action.entry_x_m, action.entry_y_m)
         return out
 
     def _footprint_mask(self, w, action) -> np.ndarray:
         """(N, N) bool: every world cell of ``w`` that the crop at ``action`` reads (heights and sight lines)."""
-        return self.sensing.crop_support_mask(w.height_m, action.entry_x_m, action.entry_y_m, action.heading_rad,
-                                              self.cfg.sensing, w.cell_size_m)
+        return sensing.crop_support_mask(w.height_m, action.entry_x_m, action.entry_y_m, action.heading_rad,
+                                         self.cfg.sensing, w.cell_size_m)
 
     def _candidates(self, w, action, rng_seed: list[int]):
         """Simulate the 7 fixed-offset candidates from copies of the same pre-action world."""
         acts, outs, outs_true = [], [], []
-        for j, cand in enumerate(candidate_actions(action, self.physics.Action)):
-            res = self.physics.scoop(w.copy(), cand, self.cfg, np.random.default_rng(rng_seed + [j]))
+        for j, cand in enumerate(candidate_actions(action, physics.Action)):
+            res = physics.scoop(w.copy(), cand, self.cfg, np.random.default_rng(rng_seed + [j]))
             acts.append(cand.to_vector())
             outs.append(res.outcome)
             outs_true.append(res.outcome_true)
@@ -346,11 +340,11 @@ class _Builder:
         for _ in range(HISTORY_SCOOPS):
             best, best_hits = None, None
             for _ in range(HISTORY_DRAWS):
-                a = self.physics.sample_action(base, self.cfg, rng, near_xy_m=(target.entry_x_m, target.entry_y_m),
-                                               near_radius_m=HISTORY_RADIUS_M[1], avoid=keep_off)
+                a = physics.sample_action(base, self.cfg, rng, near_xy_m=(target.entry_x_m, target.entry_y_m),
+                                          near_radius_m=HISTORY_RADIUS_M[1], avoid=keep_off)
                 if math.hypot(a.entry_x_m - target.entry_x_m, a.entry_y_m - target.entry_y_m) < HISTORY_RADIUS_M[0]:
                     continue
-                rows, cols, _, _ = self.physics._sweep(base, a, self.cfg)
+                rows, cols, _, _ = physics._sweep(base, a, self.cfg)
                 on = rows >= 0
                 hits = int(keep_off[rows[on], cols[on]].sum())
                 if best_hits is None or hits < best_hits:
@@ -358,7 +352,7 @@ class _Builder:
                 if hits == 0:
                     break
             if best is None:  # every draw was too close: take one anyway (a tiny pile)
-                best = self.physics.sample_action(base, self.cfg, rng)
+                best = physics.sample_action(base, self.cfg, rng)
             out.append(best)
         return out
 
@@ -377,8 +371,8 @@ class _Builder:
                        overrides: list[dict] | None = None):
         """Episodes of one matched group (module docstring)."""
         rng = self._rng(u)
-        base = self.world.make_world(self.cfg, rng, geometry=geometry)
-        target = self.physics.sample_action(base, self.cfg, rng, near_xy_m=near_xy, near_radius_m=3.0)
+        base = world.make_world(self.cfg, rng, geometry=geometry)
+        target = physics.sample_action(base, self.cfg, rng, near_xy_m=near_xy, near_radius_m=3.0)
         history_actions = self._history_actions(base, rng, target)
         mask = self._footprint_mask(base, target)
         # every world of one geometry starts from the same heights (make_world settles with the neutral
@@ -388,7 +382,7 @@ class _Builder:
         for j in range(variants):
             rj = self._rng(u, j + 1)
             kw = (overrides or [{}] * variants)[j]
-            wj = self.world.make_world(self.cfg, rj, geometry=base.geometry, **kw)
+            wj = world.make_world(self.cfg, rj, geometry=base.geometry, **kw)
             histories.append([self._scoop(wj, a, rj) for a in history_actions])
             self._restore_reference(wj, mask, reference)
             worlds.append(wj)
@@ -410,10 +404,10 @@ class _Builder:
     # ------------------------------------------------------------------ units
     def _unit_sequential(self, u, split, k, per_unit):
         rng = self._rng(u)
-        w = self.world.make_world(self.cfg, rng)
+        w = world.make_world(self.cfg, rng)
         scoops, near = [], None
         for _ in range(SEQUENTIAL_SCOOPS):
-            action = self.physics.sample_action(w, self.cfg, rng, near_xy_m=near, near_radius_m=2.5)
+            action = physics.sample_action(w, self.cfg, rng, near_xy_m=near, near_radius_m=2.5)
             scoops.append(self._scoop(w, action, rng))
             # mostly stay in the neighbourhood; sometimes move on across the pile
             near = (action.entry_x_m, action.entry_y_m) if rng.random() < 0.8 else None
@@ -426,7 +420,7 @@ class _Builder:
         clusters = VAL_CLUSTERS if split == "val" else TRAIN_CLUSTERS
         kind, quadrant = clusters[k % len(clusters)]
         rng = self._rng(u, 555)
-        geometry = self.world.sample_geometry(self.cfg, rng, kind)
+        geometry = world.sample_geometry(self.cfg, rng, kind)
         angle = math.pi / 4 + quadrant * math.pi / 2
         near = (geometry.center_x_m + 3.0 * math.cos(angle), geometry.center_y_m + 3.0 * math.sin(angle))
         return self._matched_group(u, split, per_unit, geometry=geometry, near_xy=near,
@@ -437,10 +431,10 @@ class _Builder:
 
     def _unit_rollout(self, u, split, k, per_unit):
         rng = self._rng(u)
-        w = self.world.make_world(self.cfg, rng)
+        w = world.make_world(self.cfg, rng)
         scoops, near = [], None
         for _ in range(ROLLOUT_MEASURED + ROLLOUT_SCOOPS):
-            action = self.physics.sample_action(w, self.cfg, rng, near_xy_m=near, near_radius_m=1.5)
+            action = physics.sample_action(w, self.cfg, rng, near_xy_m=near, near_radius_m=1.5)
             scoops.append(self._scoop(w, action, rng))
             near = (action.entry_x_m, action.entry_y_m)
         return [self._episode(u, self._scene_seed(u), "rollout", split, scoops, w.material.density_kg_m3)]
@@ -456,13 +450,13 @@ class _Builder:
 
     def _revisit_attempt(self, u, split, per_unit, attempt):
         rng = self._rng(u, 1000 + attempt) if attempt else self._rng(u)
-        w = self.world.make_world(self.cfg, rng)
+        w = world.make_world(self.cfg, rng)
         undisturbed = w.copy()
-        first = self._scoop(w, self.physics.sample_action(w, self.cfg, rng), rng)
+        first = self._scoop(w, physics.sample_action(w, self.cfg, rng), rng)
         a1 = first.action
         # the trench is backfilled with its own spoil before the next scan: the surface looks nearly
         # untouched, the ground below is loose fill and its pockets have run (hidden, remembered only)
-        self.physics.backfill(w, undisturbed.height_m, first.result.ledger.bucket_m3, self.cfg)
+        physics.backfill(w, undisturbed.height_m, first.result.ledger.bucket_m3, self.cfg)
         gaps = REVISIT_GAPS if split == "val" else (int(rng.integers(1, 21)),)
         # intervening scoops far from the disturbed region (opposite side of the pile)
         g = w.geometry
@@ -474,7 +468,7 @@ class _Builder:
         for _ in range(max(gaps)):
             action = self._far_action(w, elsewhere_rng, far, (a1.entry_x_m, a1.entry_y_m))
             elsewhere.append(action)
-        target = self.physics.Action(a1.entry_x_m, a1.entry_y_m, a1.heading_rad, a1.travel_m,
+        target = physics.Action(a1.entry_x_m, a1.entry_y_m, a1.heading_rad, a1.travel_m,
                                      min(a1.depth_m + 0.1, 1.2), a1.speed_mps, a1.curl_deg)
         episodes = []
         for j, gap in enumerate(gaps):
@@ -499,8 +493,8 @@ class _Builder:
         anywhere) at least ``min_distance_m`` away, else the farthest draw if it is ``floor_m`` away."""
         best, best_d = None, -1.0
         for k in range(40):
-            a = self.physics.sample_action(w, self.cfg, rng, near_xy_m=near_xy if k < 20 else None,
-                                           near_radius_m=5.0)
+            a = physics.sample_action(w, self.cfg, rng, near_xy_m=near_xy if k < 20 else None,
+                                      near_radius_m=5.0)
             d = math.hypot(a.entry_x_m - avoid_xy[0], a.entry_y_m - avoid_xy[1])
             if d >= min_distance_m:
                 return a
@@ -553,15 +547,11 @@ def ambiguity_holds(episodes) -> bool:
 
 def _self_candidates(s: _Scoop):
     """History scoops are not decision states: all 7 slots repeat the executed action and outcome."""
-    from pbdata.schema import CANDIDATE_COUNT
-
     act = np.repeat(s.action.to_vector()[None].astype(np.float32), CANDIDATE_COUNT, 0)
     out = np.repeat(s.result.outcome[None].astype(np.float32), CANDIDATE_COUNT, 0)
     return act, out, np.repeat(s.result.outcome_true[None], CANDIDATE_COUNT, 0)
 
 
 def _renumber(episode, episode_id: int):
-    from pbdata.schema import Episode, Record
-
     return Episode([Record(r.values | {"episode_id": episode_id}, r.hidden) for r in episode.records])
 

@@ -30,6 +30,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from pbdata.generators.minislope.config import BucketConfig
+from pbdata.generators.minislope.panels import HIDDEN_BLOCKS
+from pbdata.schema import CROP_SHAPE, CropGrid
 from pbdata.store import Store
 
 OUTCOMES = ("V", "F", "q", "R")
@@ -107,9 +110,6 @@ def _expand(x: np.ndarray, action: np.ndarray) -> np.ndarray:
 def sweep_cells(action: np.ndarray, width_m: float | None = None) -> np.ndarray:
     """(N, 33, 25) bool: crop samples over the swept strip 0 <= u <= travel, |v| <= width / 2 (default:
     the configured bucket width)."""
-    from pbdata.generators.minislope.config import BucketConfig
-    from pbdata.schema import CROP_SHAPE, CropGrid
-
     width_m = BucketConfig().width_m if width_m is None else width_m
 
     g = CropGrid()
@@ -122,8 +122,6 @@ def sweep_cells(action: np.ndarray, width_m: float | None = None) -> np.ndarray:
 def _resample(src: np.ndarray, src_tf: np.ndarray, dst_tf: np.ndarray) -> np.ndarray:
     """Bilinear resampling of crops src (N, A, L) (NaN invalid) from frames src_tf (N, 3) [x, y, heading]
     into the sample points of frames dst_tf (N, 3); NaN where any support sample is invalid or outside."""
-    from pbdata.schema import CROP_SHAPE, CropGrid
-
     g = CropGrid()
     na, nl = CROP_SHAPE
     u = g.u0_m + g.du_m * np.arange(na)
@@ -153,8 +151,6 @@ def _resample(src: np.ndarray, src_tf: np.ndarray, dst_tf: np.ndarray) -> np.nda
 
 def signal_report(store: Store, seed: int = 0) -> dict:
     """The report of the module docstring for one matched panel store."""
-    from pbdata.generators.minislope.panels import HIDDEN_BLOCKS
-
     idx = store.index()
     targets = idx.index[idx["matched_group"] >= 0].to_numpy()
     if len(targets) < 8:

@@ -30,6 +30,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from pbdata.errors import PbdataError
+from pbdata.store import _LOCK, Store
 
 MIB = 1 << 20
 PIECE_MIB = 16
@@ -51,8 +52,6 @@ def sha256_of(path: Path) -> str:
 
 def store_summary(store_path: Path) -> dict:
     """Content hash and counts of a store (``pbdata info``'s first lines), without newton."""
-    from pbdata.store import Store
-
     s = Store.open(store_path)
     return {"content_hash": s.content_hash, "records": s.n_records, "episodes": s.n_episodes,
             "units": s.units_done, "planned_units": s.planned_units, "complete": s.complete,
@@ -62,8 +61,6 @@ def store_summary(store_path: Path) -> dict:
 
 def _members(store_path: Path) -> list[tuple[Path, str]]:
     """(file, name in the archive) for the store and its unit checkpoints, in a fixed order."""
-    from pbdata.store import _LOCK
-
     units = store_path.with_name(store_path.name + ".units")
     out = []
     for root in (store_path, units):

@@ -24,6 +24,7 @@ from pbdata.generators.mpm.collect import require_newton
 from pbdata.generators.mpm.config import config_for_scale
 from pbdata.generators.mpm.materials import GROUPS, Material
 from pbdata.generators.mpm.scene import WORLD_CENTRE_M, Heap, lattice
+from pbdata.generators.mpm.sim import single_scene
 
 
 def profile_slope_deg(q: np.ndarray, radius_m: float, bin_m: float, centre_xy=(WORLD_CENTRE_M, WORLD_CENTRE_M),
@@ -67,7 +68,6 @@ def repose_angle(group: int, steepness: float = 1.6, height_m: float = 0.8, side
     particles and settle time [s].
     """
     require_newton()
-    from pbdata.generators.mpm.sim import single_scene
 
     mat = GROUPS[group]
     if mu is not None:

@@ -39,6 +39,7 @@ from pbdata.generators.mpm.config import MpmConfig, SegmentSpec, config_for_scal
 from pbdata.generators.mpm.controller import CONTROLLER_VISIBLE, draw_scoop
 from pbdata.generators.mpm.materials import GROUPS
 from pbdata.generators.mpm.scene import draw_heaps, lattice
+from pbdata.generators.mpm.sim import RIGID_PLASTIC_E_PA, MpmBatch, SceneSpec
 from pbdata.schema import CROP_SHAPE, CropGrid, Episode, Record
 from pbdata.store import code_version
 
@@ -179,22 +180,16 @@ def require_newton() -> None:
 
 def build_scene(cfg: MpmConfig, spec: SegmentSpec, seed_value: int, cache_dir: str | None = None):
     """Build (not settle) the Newton scene of a segment, alone in its model."""
-    from pbdata.generators.mpm.sim import MpmBatch
-
     return MpmBatch(cfg, [_scene_spec(cfg, spec, seed_value)], cache_dir=cache_dir).scenes[0]
 
 
 def build_batch(cfg: MpmConfig, units: Sequence[int], cache_dir: str | None = None):
     """Build (not settle) one Newton model holding the scenes of segments ``units``, in that order."""
-    from pbdata.generators.mpm.sim import MpmBatch
-
     return MpmBatch(cfg, [_scene_spec(cfg, cfg.segments[u], scene_seed(cfg.seed, cfg.segments[u])) for u in units],
                     cache_dir=cache_dir)
 
 
 def _scene_spec(cfg: MpmConfig, spec: SegmentSpec, seed_value: int):
-    from pbdata.generators.mpm.sim import SceneSpec
-
     mat = GROUPS[spec.material_group]
     rng = np.random.default_rng(seed_value)
     heaps = draw_heaps(rng, spec.task_side_m, cfg.scene, mat.friction_deg)
@@ -421,8 +416,6 @@ def _record(cfg, u, i, spec, sseed, sp, res, pre_h, pre_v, post_h, post_v, settl
     )
     hidden = {k: np.float64(v) for k, v in mat.hidden().items()}
     if cfg.solver.rigid_plastic:
-        from pbdata.generators.mpm.sim import RIGID_PLASTIC_E_PA
-
         hidden["young_modulus_pa"] = np.float64(RIGID_PLASTIC_E_PA)
     hidden.update(
         target_load_kn=np.float64(sp.target_load_kn), peak_force_raw_kn=np.float64(res.peak_force_raw_kn),

@@ -18,6 +18,7 @@ from typing import Any
 
 from pbdata.generators._checks import check_in as _in
 from pbdata.generators._checks import check_range as _range
+from pbdata.generators.mpm.materials import GROUPS
 
 SCALES = ("smoke", "paper", "large")
 
@@ -323,8 +324,6 @@ class MpmConfig:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
         if not isinstance(self.scenes_per_batch, int) or not 1 <= self.scenes_per_batch <= 64:
             raise ValueError(f"scenes_per_batch must be an integer in [1, 64], got {self.scenes_per_batch!r}")
-        from pbdata.generators.mpm.materials import GROUPS
-
         for i, s in enumerate(self.segments):
             if s.material_group not in GROUPS:
                 raise ValueError(f"segments[{i}].material_group must be one of {tuple(GROUPS)}, got {s.material_group}")

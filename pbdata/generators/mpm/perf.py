@@ -15,6 +15,12 @@ import time
 
 import numpy as np
 
+from pbdata.generators.mpm.collect import build_batch, require_newton
+from pbdata.generators.mpm.config import config_for_scale
+from pbdata.generators.mpm.controller import draw_scoop
+from pbdata.generators.mpm.materials import GROUPS
+from pbdata.schema import CropGrid
+
 
 def measure(scale: str = "smoke", seed: int = 0, scoops: int = 1, segment: int = 0, config=None,
             cache_dir: str | None = None, scenes: int = 1) -> dict:
@@ -27,9 +33,6 @@ def measure(scale: str = "smoke", seed: int = 0, scoops: int = 1, segment: int =
     extrapolates the scale's whole collection at this throughput (its scoops, plus one settle
     per batch of ``scenes``).
     """
-    from pbdata.generators.mpm.collect import build_batch, require_newton
-    from pbdata.generators.mpm.config import config_for_scale
-
     require_newton()
     if scenes < 1 or scoops < 1:
         raise ValueError(f"scenes and scoops must be >= 1, got scenes={scenes}, scoops={scoops}")
@@ -91,10 +94,6 @@ def measure(scale: str = "smoke", seed: int = 0, scoops: int = 1, segment: int =
 
 def _scoops(cfg, u: int, scene, count: int, out: list):
     """``count`` scoops of segment ``u``'s scene as a lockstep generator, timings appended to ``out``."""
-    from pbdata.generators.mpm.controller import draw_scoop
-    from pbdata.generators.mpm.materials import GROUPS
-    from pbdata.schema import CropGrid
-
     spec = cfg.segments[u]
     rng = np.random.default_rng([cfg.seed, u])
     grid, mat = CropGrid(), GROUPS[spec.material_group]

@@ -45,6 +45,7 @@ from pbdata.generators.mpm.scene import (
     INACTIVE,
     KINEMATIC,
     REMOVED,
+    action_frame,
     active_status,
     batch_offsets,
     crop_scan,
@@ -742,8 +743,6 @@ class MpmScene:
         a = self.cfg.active
         if not a.enabled:
             return np.zeros(self.n, bool)
-        from pbdata.generators.mpm.scene import action_frame
-
         u, v = action_frame(q[:, :2], plan.transform)
         u0, u1, v0, v1 = plan.swept_rect(self.cfg.controller, self.cfg.bucket)
         dist = np.maximum(np.maximum(np.maximum(u0 - u, u - u1), 0.0), np.maximum(np.maximum(v0 - v, v - v1), 0.0))
@@ -770,8 +769,6 @@ def bucket_plates(cfg: MpmConfig) -> list[tuple[tuple[float, float, float], tupl
 
 def _in_crop(q: np.ndarray, transform: np.ndarray, grid: CropGrid | None = None) -> np.ndarray:
     """Particles whose (x, y) lies in the 5 x 5 m action-frame crop."""
-    from pbdata.generators.mpm.scene import action_frame
-
     grid = grid or CropGrid()
     u, v = action_frame(q[:, :2], transform)
     u1 = grid.u0_m + 32 * grid.du_m

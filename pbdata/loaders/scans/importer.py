@@ -47,12 +47,14 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from pbdata import generate
 from pbdata.loaders.scans import grid as G
 from pbdata.loaders.scans import icp as I
 from pbdata.loaders.scans.errors import ScanError
 from pbdata.loaders.scans.formats import UNIT_SCALE_M, read_points
 from pbdata.loaders.scans.manifest import SPLIT_NAMES, Manifest, ManifestRow, read_manifest
 from pbdata.schema import CROP_SHAPE, CropGrid, Episode, Record
+from pbdata.splits import segment_split
 
 GENERATOR = "scans"
 SCENARIO = "scans"
@@ -150,8 +152,6 @@ def _origin(rows: list[ManifestRow], grid: CropGrid) -> tuple[float, float, floa
 def assign_splits(segment_ids: list[str], scoop_counts: list[int], cfg: ImportConfig) -> list[str]:
     """Split of each segment, drawn by ``cfg.split_seed``: ``pbdata.splits.segment_split`` over whole
     segments with the ``split_segments`` shares (its "test" is called "heldout" here)."""
-    from pbdata.splits import segment_split
-
     shares = np.asarray(cfg.split_segments, np.float64) / sum(cfg.split_segments)
     fractions = {n: float(s) for n, s in zip(("train", "dev", "test"), shares) if s > 0}
     fractions[next(iter(fractions))] += 1.0 - sum(fractions.values())  # exact sum of 1 after rounding
@@ -325,8 +325,6 @@ def _scoop(manifest: Manifest, seg: Segment, t: int, cfg: ImportConfig, grid: Cr
 # ---------------------------------------------------------------------------------------------- plan
 def plan(folder: str | Path, cfg: ImportConfig = ImportConfig(), grid: CropGrid = G.DEFAULT_GRID):
     """The import of ``folder`` as a resumable ``pbdata.generate.Plan`` (one unit per segment)."""
-    from pbdata.generate import Plan
-
     manifest = read_manifest(folder)
     segs = segments(manifest, cfg, grid)
     files = {}
@@ -353,16 +351,14 @@ def plan(folder: str | Path, cfg: ImportConfig = ImportConfig(), grid: CropGrid 
             print(f"pbdata: {m}", file=sys.stderr, flush=True)
         return [Episode(records)]
 
-    return Plan(generator=GENERATOR, config=config, unit_count=len(segs), make_unit=make_unit,
-                hidden_fields=HIDDEN_FIELDS, optional_fields=("split",), batch_units=8,
-                record_count=sum(s.scoop_count for s in segs))
+    return generate.Plan(generator=GENERATOR, config=config, unit_count=len(segs), make_unit=make_unit,
+                         hidden_fields=HIDDEN_FIELDS, optional_fields=("split",), batch_units=8,
+                         record_count=sum(s.scoop_count for s in segs))
 
 
 def import_scans(folder: str | Path, out: str | Path, cfg: ImportConfig = ImportConfig(), mode: str = "create",
                  progress: bool = True, workers: int | None = None):
     """Import a scan folder into the store ``out`` (mode: create | resume | overwrite); return the open store."""
-    from pbdata import generate
-
     return generate.run(plan(folder, cfg), out, mode=mode, progress=progress, workers=workers)
 
 

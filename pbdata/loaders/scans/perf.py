@@ -29,6 +29,9 @@ import numpy as np
 
 from pbdata.loaders.scans.formats import read_points, write_points
 from pbdata.loaders.scans.grid import DEFAULT_GRID, cell_index, grid_points
+from pbdata.loaders.scans.icp import IcpConfig, align
+from pbdata.loaders.scans.importer import ImportConfig, import_scans
+from pbdata.loaders.scans.manifest import REQUIRED_COLUMNS
 
 SITE_M = np.array([4000.0, 7000.0, 0.0])  # the benchmark scans' site frame offset [m]
 
@@ -72,8 +75,6 @@ def _folder(folder: Path, rng: np.random.Generator, segments: int, scoops: int, 
     """A scan folder of segments x scoops rows with LAS scans (benchmark input)."""
     import csv
 
-    from pbdata.loaders.scans.manifest import REQUIRED_COLUMNS
-
     rows = []
     for s in range(segments):
         for t in range(1, scoops + 1):
@@ -93,9 +94,6 @@ def _folder(folder: Path, rng: np.random.Generator, segments: int, scoops: int, 
 def measure(seconds: float = 3.0, scan_points: int = 200_000, segments: int = 10, scoops: int = 10,
             icp: bool = True) -> dict[str, Any]:
     """Run the benchmarks (module docstring) and return the figures."""
-    from pbdata.loaders.scans.icp import IcpConfig, align
-    from pbdata.loaders.scans.importer import ImportConfig, import_scans
-
     rng = np.random.default_rng(0)
     result: dict[str, Any] = {"load_average_1min": os.getloadavg()[0], "cpu_count": os.cpu_count()}
     with tempfile.TemporaryDirectory(prefix="pbperf-scans-") as tmp:

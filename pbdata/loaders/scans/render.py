@@ -40,11 +40,13 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from pbdata.generators.minislope import MiniSlopeConfig, make_world, sample_action, scoop
 from pbdata.loaders.scans.errors import ScanError
 from pbdata.loaders.scans.formats import write_points
 from pbdata.loaders.scans.grid import DEFAULT_GRID
 from pbdata.loaders.scans.manifest import MANIFEST, REQUIRED_COLUMNS
 from pbdata.schema import CropGrid
+from pbdata.store import Store
 
 SITE_OFFSET_M = (1000.0, 2000.0)
 """World (0, 0) of every segment in the rendered site frame [m]."""
@@ -220,8 +222,6 @@ def render_store(store_path: str | Path, out: str | Path, seed: int = 0, cfg: Sc
     """Render a store's records into ``out`` (scans/ + manifest.csv); return the manifest path."""
     from tqdm import tqdm
 
-    from pbdata.store import Store
-
     out = _prepare(out, formats, overwrite)
     store = Store.open(store_path)
     starts = store.episode_starts()
@@ -304,8 +304,6 @@ def render_worlds(out: str | Path, segments: int = 2, scoops: int = 5, seed: int
     Unlike ``render_store`` the scanner sees the world beyond the crop (faces, deposits, the ground
     ICP holds on to), and occlusion comes from the full pile. The bucket log is MiniSlope's measured V."""
     from tqdm import tqdm
-
-    from pbdata.generators.minislope import MiniSlopeConfig, make_world, sample_action, scoop
 
     out = _prepare(out, formats, overwrite)
     ms = MiniSlopeConfig()
