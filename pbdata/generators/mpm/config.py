@@ -38,7 +38,7 @@ class SolverConfig:
     tolerance: float = 1.0e-4
     """Rheology solver tolerance [-] (Newton default)."""
     collider_basis: str = "Q1"
-    """Collider basis; Q1 measured fastest in issue 7 (S2 is Newton's default)."""
+    """Collider basis; Q1 measured fastest of the collider bases (S2 is Newton's default)."""
     strain_basis: str = "P0"
     """Strain basis (Newton default)."""
     ground_friction: float = 0.5
@@ -96,7 +96,7 @@ class SceneConfig:
     """Longest settling time; a pile that has not settled by then raises [s]. The paper-scale
     pile (H200) still had its 99.9 % speed quantile at 0.072 m/s after 4 s."""
     settle_force_tol: float = 0.01
-    """Settled when the 0.1 s mean floor force is within this fraction of M g [-] (issue 7: 1 %)."""
+    """Settled when the 0.1 s mean floor force is within this fraction of M g [-]."""
     settle_speed_mps: float = 0.05
     """... and the settle_speed_quantile of particle speeds is below this [m/s]."""
     settle_speed_quantile: float = 0.999
@@ -139,9 +139,9 @@ class BucketConfig:
     inner_height_m: float = 0.40
     """Back-wall height above the floor [m]."""
     wall_m: float = 0.12
-    """Wall, floor and back plate thickness [m]; >= one voxel, or particles leak (issue 7)."""
+    """Wall, floor and back plate thickness [m]; >= one voxel, or particles leak through (docs/mpm.md, "Physics")."""
     count_pad_m: float = 0.05
-    """Counting box = cavity grown by this into the walls, about half a voxel (issue 7) [m]."""
+    """Counting box = cavity grown by this into the walls, about half a voxel: particles can sit in the wall's outer voxel [m]."""
 
     def __post_init__(self) -> None:
         for name in ("inner_length_m", "inner_width_m", "inner_height_m"):
@@ -224,7 +224,7 @@ class ControllerConfig:
     post_settle_s: float = 0.2
     """Settling after unloading, bucket parked, before the post-scoop scan [s]."""
     force_smooth_s: float = 0.05
-    """Moving-average window of the stored peak force [s] (issue 7: 50 ms)."""
+    """Moving-average window of the stored peak force [s]."""
 
     def __post_init__(self) -> None:
         _range("travel_m", self.travel_m, 0.05, 10.0)

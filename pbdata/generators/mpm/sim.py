@@ -512,7 +512,7 @@ class MpmScene:
         """Step with the bucket parked until the floor carries M g and the pile is at rest.
 
         Raises RuntimeError when the 0.1 s mean floor force is not within settle_force_tol of
-        M g (issue 7: 1 %) with the settle_speed_quantile of particle speeds under
+        M g with the settle_speed_quantile of particle speeds under
         settle_speed_mps by settle_max_s (at that deadline: within the full tolerance, with the
         settle_deadline_quantile instead). Returns settle_s, floor_force_ratio, speed_mps (that
         quantile) and max_speed_mps.

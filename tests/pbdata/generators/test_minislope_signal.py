@@ -1,8 +1,8 @@
 """Signal gates of the MiniSlope matched panels at paper scale (docs/minislope.md, "Signal").
 
 The default run checks the committed report: made on the data this code generates (its dataset
-hashes are the golden paper hashes, which test_portable_data.py regenerates) and every gate that
-the issue sets holds in it, except the loosened-ground gate, which is recorded as not met. The
+hashes are the golden paper hashes, which test_portable_data.py regenerates) and every gate of
+docs/minislope.md ("Signal") holds in it, except the loosened-ground gate, which is recorded as not met. The
 slow test regenerates the four paper panels (about a minute each on 2 cores) and recomputes the
 report from scratch.
 """

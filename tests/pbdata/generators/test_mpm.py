@@ -269,7 +269,7 @@ def test_killed_segment_continues_from_its_scoop_checkpoint(newton_ok, tmp_path)
     np.testing.assert_array_equal(resumed[0]["pre_height_m"], whole[0]["pre_height_m"])  # the settled pile
     for i in range(2):  # both scoops ran from a restored scene
         # rng state restored: the drawn action parameters are equal; the entry point (x, y) sits
-        # on the surface the previous scoop left, which differs by a few mm (session 3: 4 mm)
+        # on the surface the previous scoop left, which differs by a few mm (4 mm measured)
         np.testing.assert_array_equal(resumed[i]["action"][:6], whole[i]["action"][:6])
         np.testing.assert_allclose(resumed[i]["action"][6:], whole[i]["action"][6:], atol=0.1)
         assert resumed[i]["outcome"][0] == pytest.approx(whole[i]["outcome"][0], rel=0.05, abs=2e-3)
