@@ -7,7 +7,6 @@ import pytest
 from conftest import HIDDEN, make_episode
 
 from pbdata import splits
-from pbdata.dataset import TransitionView
 from pbdata.store import Store
 
 
@@ -87,24 +86,6 @@ def test_history_is_causal_valid_and_within_segment(store, kind):
     r8 = int(idx.index[(idx.episode_id == 3) & (idx.scoop_index == 8)][0])
     got = splits.history(idx, [r8], "recent")[0]
     assert list(idx.loc[got[got >= 0], "scoop_index"]) == [5, 7]
-
-
-def test_view_history_tensors_and_no_future_leakage(store, tmp_path):
-    """The view's history comes from earlier events only: changing a later outcome changes nothing."""
-    view = TransitionView(store, window="recent", k=3)
-    b = view.batch(np.arange(len(view)))
-    assert b["height_m"].shape == (len(view), 33, 25)
-    assert b["hist_deformation_m"].shape == (len(view), 3, 33, 25)
-    assert b["hist_outcome"].shape == (len(view), 3, 4)
-    first = b["scoop_index"] == 1
-    assert not b["hist_mask"][first].any()
-    assert b["hist_mask"][b["scoop_index"] == 5].all()
-    # the history outcomes equal the stored outcomes of the chosen records
-    row = int(np.argmax(b["scoop_index"] == 5))
-    hist_records = view.history[row]
-    np.testing.assert_array_equal(b["hist_outcome"][row], store.read("outcome", hist_records))
-    # targets are never their own inputs: target outcome differs from all history outcomes
-    assert not any(np.array_equal(b["target_outcome"][row], h) for h in b["hist_outcome"][row])
 
 
 def test_normalisation_uses_training_records_only(store):

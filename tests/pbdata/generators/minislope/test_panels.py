@@ -30,7 +30,7 @@ def stores(tmp_path_factory):
 @pytest.mark.parametrize("panel", panels.PANELS)
 def test_every_smoke_panel_hash_is_golden(stores, panel):
     """The content hash of each smoke panel is pinned (test_portable_data.py says why it holds on every CPU)."""
-    golden = json.loads((Path(__file__).with_name("golden_hashes.json")).read_text())["smoke"]
+    golden = json.loads((Path(__file__).parents[1] / "golden_hashes.json").read_text())["smoke"]
     assert stores[panel].content_hash == golden[panel]
 
 
@@ -202,3 +202,27 @@ def test_panel_is_learnable_from_hidden_state_and_history(tmp_path):
     # 0.66 / 0.65; the ridge fits go through BLAS, whose last bits vary by CPU, far below these margins
     assert s["V_r2_oracle"] > 0.2 and s["F_r2_oracle"] > 0.2
     assert s["V_r2_history"] > 0.15 and s["F_r2_history"] > 0.3
+
+
+@pytest.mark.parametrize("panel, split_sizes", [
+    ("rollout", {"val": 2}), ("sequential", {"train": 1}), ("tiles", {"train": 4, "val": 4}),
+    ("decision", {"val": 4}), ("revisit", {"val": 1}),
+])
+def test_planned_record_count_equals_the_records_written(tmp_path, panel, split_sizes):
+    """A finished store holds exactly the plan's records and units, and reads as complete."""
+    plan = panels.plan(panel, "smoke", seed=0, split_sizes=split_sizes)
+    store = generate.run(plan, tmp_path / "s.zarr", progress=False, workers=1)
+    assert store.n_records == plan.record_count == store.planned_records
+    assert store.units_done == plan.unit_count == store.planned_units and store.complete is True
+
+
+def test_revisit_training_units_leave_the_record_count_open():
+    """Training revisit gaps are drawn, so the plan names units only."""
+    assert panels.plan("revisit", "smoke").record_count is None
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5])
+def test_plan_refuses_a_seed_numpy_cannot_take(seed):
+    """A negative or non-integer seed is a ValueError naming it, before any unit is built."""
+    with pytest.raises(ValueError, match="seed must be an integer >= 0"):
+        panels.plan("rollout", "smoke", seed=seed)

@@ -17,8 +17,8 @@ import pytest
 
 from pbdata.generators.minislope import signal
 
-REPORT = Path(__file__).resolve().parents[3] / "leaderboards" / "signal.json"
-GOLDEN = json.loads((Path(__file__).with_name("golden_hashes.json")).read_text())["paper"]
+REPORT = Path(__file__).resolve().parents[4] / "leaderboards" / "signal.json"
+GOLDEN = json.loads((Path(__file__).parents[1] / "golden_hashes.json").read_text())["paper"]
 HOLDING = [g for g in signal.GATES if not g.startswith("V or dH loosened")]
 NOT_MET = [g for g in signal.GATES if g.startswith("V or dH loosened")]
 

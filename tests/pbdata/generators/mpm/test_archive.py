@@ -24,7 +24,7 @@ from pbdata.errors import PbdataError
 from pbdata.generators.mpm import archive
 from pbdata.store import Store
 
-REPO = Path(__file__).resolve().parents[3]
+REPO = Path(__file__).resolve().parents[4]
 
 
 def test_checkpoint_arrays_pack_small_and_back_exactly():

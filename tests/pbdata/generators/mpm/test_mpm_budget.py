@@ -1,6 +1,6 @@
 """Time-budgeted generation (``pbdata generate --time-budget``): stop cleanly before the budget
 runs out, at a commit or at a unit's own checkpoint, and continue with ``--resume`` (stand-in
-plans, no simulator; the MPM segment stopped by its budget: test_mpm_windows.py, slow)."""
+plans, no simulator; the MPM segment stopped by its budget: test_archive.py, slow)."""
 
 from __future__ import annotations
 

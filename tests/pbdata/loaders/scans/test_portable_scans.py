@@ -14,7 +14,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-TESTS = Path(__file__).resolve().parents[2]
+TESTS = Path(__file__).resolve().parents[3]
 GOLDEN_HASH = "500ca6b55a50f1d76fafb6392272528e41a0fe1e70346d2ae7dbff7d09eb49ff"  # made on an AMD EPYC (AVX2)
 
 _SCRIPT = """
