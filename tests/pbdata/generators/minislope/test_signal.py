@@ -1,8 +1,8 @@
 """Signal gates of the MiniSlope matched panels at paper scale (docs/minislope.md, "Signal").
 
 The default run checks the committed report: made on the data this code generates (its dataset
-hashes are the golden paper hashes, which test_portable_data.py regenerates) and every gate that
-the issue sets holds in it, except the loosened-ground gate, which is recorded as not met. The
+hashes are the golden paper hashes, which test_portable_data.py regenerates) and every gate of
+docs/minislope.md ("Signal") holds in it, except the loosened-ground gate, which is recorded as not met. The
 slow test regenerates the four paper panels (about a minute each on 2 cores) and recomputes the
 report from scratch.
 """
@@ -17,8 +17,8 @@ import pytest
 
 from pbdata.generators.minislope import signal
 
-REPORT = Path(__file__).resolve().parents[3] / "leaderboards" / "signal.json"
-GOLDEN = json.loads((Path(__file__).with_name("golden_hashes.json")).read_text())["paper"]
+REPORT = Path(__file__).resolve().parents[4] / "leaderboards" / "signal.json"
+GOLDEN = json.loads((Path(__file__).parents[1] / "golden_hashes.json").read_text())["paper"]
 HOLDING = [g for g in signal.GATES if not g.startswith("V or dH loosened")]
 NOT_MET = [g for g in signal.GATES if g.startswith("V or dH loosened")]
 
