@@ -1,6 +1,6 @@
 """ConvGRU history baseline (paper App. C.1): recurrent state over event feature maps.
 
-It receives exactly PileBelief's event stream (``pbbench.models.base.Event``) but no world
+It receives exactly PileBelief's event stream (``pbbench.models.types.Event``) but no world
 registration: each completed event becomes a feature map in its own crop frame, with
 action, response, time and world-coordinate channels, and a convolutional GRU folds the
 maps into one state in a fixed (half-resolution) canvas. A query reads that state with
@@ -39,19 +39,12 @@ from pbbench.features import (
     crop_channels,
     response_features,
 )
-from pbbench.models import world
-from pbbench.models.base import (
-    Belief,
-    ConvGRUCell,
-    Event,
-    HistoryModel,
-    ModelConfig,
-    Obs,
-    ResidualConfig,
-    channels_last,
-    stack_events,
-)
+from pbbench.models import world_grid
+from pbbench.models.heads import ResidualConfig
+from pbbench.models.layers import ConvGRUCell, channels_last
 from pbbench.models.local import LocalOutput, LocalPrior
+from pbbench.models.types import Belief, Event, ModelConfig, Obs, stack_events
+from pbbench.models.world_model import HistoryModel
 
 SPATIAL_CHANNELS = CHANNEL_COUNT + 1 + 2  # 8
 CONSTANT_CHANNELS = ACTION_FEATURE_COUNT + 8 + 1  # 15
@@ -81,8 +74,8 @@ class ConvGRUConfig(ModelConfig):
 
 def coordinate_channels(transform: torch.Tensor) -> torch.Tensor:
     """(B, 2, A, L) world coordinates of the crop samples, scaled to [-1, 1] over the world."""
-    xy = world.crop_world_xy_m(transform)  # (B, A, L, 2)
-    return (xy / (world.SIZE_M / 2) - 1).permute(0, 3, 1, 2)
+    xy = world_grid.crop_world_xy_m(transform)  # (B, A, L, 2)
+    return (xy / (world_grid.SIZE_M / 2) - 1).permute(0, 3, 1, 2)
 
 
 def event_maps(event: Event, index: torch.Tensor, time_scale: float) -> tuple[torch.Tensor, torch.Tensor]:

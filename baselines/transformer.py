@@ -1,6 +1,6 @@
 """History Transformer baseline (paper App. C.1): spatial event tokens read by attention.
 
-It receives PileBelief's event stream (``pbbench.models.base.Event``). ``write`` turns each
+It receives PileBelief's event stream (``pbbench.models.types.Event``). ``write`` turns each
 event's crop (crop channels + deformation / 0.08 m) into P = 5 x 4 = 20 spatial tokens by
 three stride-2 convolutions, adds action and response embeddings, and keeps the tokens with
 the event's pose and write index (the Transformer "retains the event tokens"). ``predict``
@@ -37,17 +37,11 @@ from pbbench.features import (
     crop_channels,
     response_features,
 )
-from pbbench.models.base import (
-    Belief,
-    Event,
-    HistoryModel,
-    ModelConfig,
-    Obs,
-    ResidualConfig,
-    channels_last,
-    stack_events,
-)
-from pbbench.models.local import LocalOutput, LocalPrior, conv_nhwc
+from pbbench.models.heads import ResidualConfig
+from pbbench.models.layers import channels_last, conv_nhwc
+from pbbench.models.local import LocalOutput, LocalPrior
+from pbbench.models.types import Belief, Event, ModelConfig, Obs, stack_events
+from pbbench.models.world_model import HistoryModel
 
 GRID = ((A + 7) // 8, (L + 7) // 8)  # (5, 4) token grid after three stride-2 convolutions
 P = GRID[0] * GRID[1]  # 20 tokens per crop, each covering about 1.25 x 1.7 m

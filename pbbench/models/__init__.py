@@ -1,11 +1,22 @@
 """World models by name: "local", "pilebelief", "convgru", "transformer".
 
-All four share the verbs of ``pbbench.models.base.WorldModel`` (``init_belief``, ``write``,
-``predict``, ``imagine``, ``predict_batch``) and one local prior class. The baselines live
-in ``baselines/`` and are imported lazily, so ``pbbench.models`` never imports them at
-module load (``baselines`` imports this package's shared parts).
+All four share the verbs of ``pbbench.models.world_model.WorldModel`` (``init_belief``,
+``write``, ``predict``, ``imagine``, ``predict_batch``) and one local prior class. The
+baselines live in ``baselines/`` and are imported lazily, so ``pbbench.models`` never imports
+them at module load (``baselines`` imports this package's shared parts).
 
     model = build_model("pilebelief", prior=trained_prior, config={"topk_tiles": 12})
+
+Modules, each importing only those above it::
+
+    world_grid    world-map geometry: registered writes, crop reads, tile scores
+    types         Obs, Event, Prediction, Belief, ModelConfig and the batch converters
+    layers        channels-last helpers and the convolutional GRU cell
+    local         the local prior (LocalPrior) every model wraps
+    heads         gated residual correction heads of the history models
+    world_model   WorldModel verbs, LocalModel, HistoryModel, rollout
+    pilebelief    PileBelief; ablation: the information-ablation super-network
+    synthetic     random tensor batches with TransitionView's keys (timing and tests)
 """
 
 from __future__ import annotations
@@ -15,11 +26,12 @@ import importlib
 from collections.abc import Mapping
 from typing import Any
 
-from pbbench.models.base import Belief, Event, Obs, Prediction, WorldModel, events_from_batch, obs_from_batch
-from pbbench.models.local import LocalConfig, LocalPrior
+from pbbench.models.local import LocalConfig, LocalOutput, LocalPrior
+from pbbench.models.types import Belief, Event, Obs, Prediction, events_from_batch, obs_from_batch
+from pbbench.models.world_model import LocalModel, WorldModel, rollout
 
 MODELS: dict[str, str] = {
-    "local": "pbbench.models.local:LocalModel",
+    "local": "pbbench.models.world_model:LocalModel",
     "pilebelief": "pbbench.models.pilebelief:PileBelief",
     "convgru": "baselines.convgru:ConvGRUModel",
     "transformer": "baselines.transformer:HistoryTransformer",
@@ -29,8 +41,9 @@ MODELS: dict[str, str] = {
 HISTORY_MODELS = ("pilebelief", "convgru", "transformer")
 
 __all__ = [
-    "MODELS", "HISTORY_MODELS", "Belief", "Event", "Obs", "Prediction", "WorldModel", "LocalPrior",
-    "build_model", "model_class", "parameter_counts", "events_from_batch", "obs_from_batch",
+    "MODELS", "HISTORY_MODELS", "Belief", "Event", "Obs", "Prediction", "WorldModel", "LocalModel",
+    "LocalConfig", "LocalOutput", "LocalPrior", "build_model", "model_class", "parameter_counts",
+    "events_from_batch", "obs_from_batch", "rollout",
 ]  # fmt: skip
 
 

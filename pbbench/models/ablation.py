@@ -35,8 +35,9 @@ from pbbench.features import (
     crop_channels,
     prior_channels,
 )
-from pbbench.models.base import obs_from_batch
-from pbbench.models.local import PriorNet, conv_nhwc, pool_features
+from pbbench.models.layers import conv_nhwc
+from pbbench.models.local import PriorNet, pool_features
+from pbbench.models.types import obs_from_batch
 
 ARMS = ("height", "gradient", "envelope", "sweep_volume", "mass_flow", "history")
 ARM_LABELS = {"height": "Height", "gradient": "+ gradient", "envelope": "+ action envelope",

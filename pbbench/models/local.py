@@ -1,4 +1,4 @@
-"""Observation-conditioned local prior (paper Sec. 4.1, App. A.1) and the Local world model.
+"""Observation-conditioned local prior (paper Sec. 4.1, App. A.1), which every world model wraps.
 
 ``LocalPrior`` maps the current crop and planned action to terrain change and outcomes:
 
@@ -29,7 +29,8 @@ from pbbench.features import (
     action_features,
     crop_channels,
 )
-from pbbench.models.base import Belief, ModelConfig, Obs, WorldModel, channels_last
+from pbbench.models.layers import channels_last, conv_nhwc
+from pbbench.models.types import ModelConfig, Obs
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,15 +66,6 @@ def pool_features(features: torch.Tensor, sweep: torch.Tensor) -> torch.Tensor:
     flat = features.reshape(B, A_ * L_, C)
     w = torch.cat([torch.full_like(sweep, 1.0 / (A_ * L_)), sweep / sweep.sum((1, 2), keepdim=True).clamp_min(1e-6)], -1)
     return torch.bmm(w.reshape(B, A_ * L_, 2).transpose(1, 2), flat).reshape(B, 2 * C)  # [mean | weighted]
-
-
-def conv_nhwc(conv: nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """Apply a 2-D convolution to a channels-last map (B, H, W, C) -> (B, H', W', C').
-
-    The permuted view is a channels-last NCHW tensor, so no copy is made; 1x1 layers are
-    written as ``nn.Linear`` on the last axis instead (much faster on CPU).
-    """
-    return conv(x.permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
 
 
 class PriorNet(nn.Module):
@@ -130,16 +122,3 @@ class LocalPrior(PriorNet):
         pooled = pool_features(f, sweep)  # (B, 48)
         return LocalOutput(delta, self.outcome_head(pooled), f, pooled, sweep)
 
-
-class LocalModel(WorldModel):
-    """Local: the prior alone; its belief carries only the world height (for rollouts)."""
-
-    name = "local"
-    config_class = LocalConfig
-
-    def __init__(self, prior: LocalPrior | None = None, config: LocalConfig | None = None):
-        prior = prior or LocalPrior(config)
-        super().__init__(prior, prior.config)  # Local's config is its prior's
-
-    def has_history(self, belief: Belief) -> torch.Tensor:
-        return torch.zeros_like(belief.event_count, dtype=torch.bool)

@@ -22,7 +22,7 @@ The read-correct-write loop::
         keep = TopK_12(rho) (sparse) or every tile (dense)   # rho from per-tile |dH| sums
         E = bilinear read of G at the crop, kept tiles only / 0.08       # (B, 3, A, L)
         z_S = CNN_3-24-24([E, resample(h)]);  z_R = MLP_12-24-24(Q / c)
-        y = y_L + g_S d_S(z_S, crop) + g_R d_R(z_R, crop)                # base.ResidualHeads
+        y = y_L + g_S d_S(z_S, crop) + g_R d_R(z_R, crop)                # heads.ResidualHeads
 
 ``recursive=True`` adds the ConvGRU state on the 1 m tile grid: every write is one
 recurrent update (``recurrent_updates`` counts them), so a 12-step sequence costs 12
@@ -38,19 +38,12 @@ import torch
 from torch import nn
 
 from pbbench.features import DELTA_SCALE_M, response_features
-from pbbench.models import world
-from pbbench.models.base import (
-    Belief,
-    ConvGRUCell,
-    Event,
-    HistoryModel,
-    ModelConfig,
-    Obs,
-    ResidualConfig,
-    channels_last,
-    fifo_push,
-)
-from pbbench.models.local import LocalOutput, LocalPrior, conv_nhwc
+from pbbench.models import world_grid
+from pbbench.models.heads import ResidualConfig
+from pbbench.models.layers import ConvGRUCell, channels_last, conv_nhwc
+from pbbench.models.local import LocalOutput, LocalPrior
+from pbbench.models.types import Belief, Event, ModelConfig, Obs, fifo_push
+from pbbench.models.world_model import HistoryModel
 
 MEMORIES = ("spatial", "global")
 
@@ -81,7 +74,7 @@ class PileBeliefConfig(ModelConfig):
     def __post_init__(self) -> None:
         if self.memory not in MEMORIES:
             raise ValueError(f"memory must be one of {MEMORIES}, got {self.memory!r}")
-        for name, lo, hi in (("raw_events", 1, 64), ("response_events", 1, 64), ("topk_tiles", 1, world.T**2),
+        for name, lo, hi in (("raw_events", 1, 64), ("response_events", 1, 64), ("topk_tiles", 1, world_grid.T**2),
                              ("width", 1, 512), ("state_channels", 1, 256)):
             v = getattr(self, name)
             if not lo <= v <= hi:
@@ -116,7 +109,7 @@ class PileBelief(HistoryModel):
     # ---- memory
     def _init_memory(self, batch_size: int, device: torch.device) -> dict[str, torch.Tensor]:
         cfg = self.config
-        B, E, R, Wc, T = batch_size, cfg.raw_events, cfg.response_events, world.W, world.T
+        B, E, R, Wc, T = batch_size, cfg.raw_events, cfg.response_events, world_grid.W, world_grid.T
         mem = {
             "deformation_m": torch.zeros(B, E, Wc, Wc, device=device),
             "support": torch.zeros(B, E, Wc, Wc, dtype=torch.bool, device=device),
@@ -133,10 +126,10 @@ class PileBelief(HistoryModel):
     def _write_memory(self, memory: Mapping[str, torch.Tensor], event: Event,
                       event_count: torch.Tensor) -> dict[str, torch.Tensor]:
         p = event.present
-        dH, sup = world.register(event.deformation_m[:, None], event.valid, event.transform)  # (B, 1, W, W)
+        dH, sup = world_grid.register(event.deformation_m[:, None], event.valid, event.transform)  # (B, 1, W, W)
         # per-tile sums kept beside the map so the TopK reader never scans the whole world
-        count = world.tile_pool(sup.to(dH.dtype))  # (B, 1, T, T)
-        abs_sum = world.tile_pool(dH.abs())
+        count = world_grid.tile_pool(sup.to(dH.dtype))  # (B, 1, T, T)
+        abs_sum = world_grid.tile_pool(dH.abs())
         mem = {
             "deformation_m": fifo_push(memory["deformation_m"], dH, p),
             "support": fifo_push(memory["support"], sup, p),
@@ -161,9 +154,9 @@ class PileBelief(HistoryModel):
     @staticmethod
     def _tile_features(dH: torch.Tensor, count: torch.Tensor, event: Event) -> tuple[torch.Tensor, torch.Tensor]:
         """Event evidence on the tile grid: (B, 7, T, T) features and (B, 1, T, T) support."""
-        mean = world.tile_pool(dH) / count.clamp_min(1) / DELTA_SCALE_M
-        mean_abs = world.tile_pool(dH.abs()) / count.clamp_min(1) / DELTA_SCALE_M
-        frac = count / world.TILE_CELLS**2
+        mean = world_grid.tile_pool(dH) / count.clamp_min(1) / DELTA_SCALE_M
+        mean_abs = world_grid.tile_pool(dH.abs()) / count.clamp_min(1) / DELTA_SCALE_M
+        frac = count / world_grid.TILE_CELLS**2
         tile_sup = count > 0
         resp = response_features(event.outcome, event.outcome_measured)[:, :, None, None] * tile_sup  # (B, 4, T, T)
         return torch.cat([mean, mean_abs, frac, resp], 1), tile_sup
@@ -173,12 +166,12 @@ class PileBelief(HistoryModel):
         """(B, T*T) bool tiles the sparse reader keeps (TopK by rho); None for dense reads."""
         if self.read_mode == "dense":
             return None
-        score = world.tile_scores(belief.memory["tile_abs_sum_m"], belief.memory["tile_count"])
-        return world.topk_tiles(score, self.config.topk_tiles)
+        score = world_grid.tile_scores(belief.memory["tile_abs_sum_m"], belief.memory["tile_count"])
+        return world_grid.topk_tiles(score, self.config.topk_tiles)
 
     def evidence(self, belief: Belief, transform: torch.Tensor) -> torch.Tensor:
         """E_t(a): (B, raw_events, A, L) selected deformation [m] resampled to the action frame."""
-        return world.read_cells(belief.memory["deformation_m"], transform, self.read_tiles(belief))
+        return world_grid.read_cells(belief.memory["deformation_m"], transform, self.read_tiles(belief))
 
     @property
     def has_static_reads(self) -> bool:
@@ -206,7 +199,7 @@ class PileBelief(HistoryModel):
         q = response_features(belief.memory["responses"], belief.memory["responses_measured"])
         state = belief.memory["state"]
         if self.config.memory == "spatial":
-            state = world.resample(state, obs.transform)  # (B, S, A, L)
+            state = world_grid.resample(state, obs.transform)  # (B, S, A, L)
         else:
             state = state[:, :, None, None].expand(-1, -1, *obs.height_m.shape[1:])  # broadcast over the crop
         x = torch.cat([self.evidence(belief, obs.transform) / DELTA_SCALE_M, state], 1)

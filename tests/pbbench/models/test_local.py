@@ -7,8 +7,7 @@ import torch
 from worldmodel_helpers import single_thread
 
 from pbbench.features import GRID, action_features, anchor_height_m, crop_channels, crop_uv_m, response_features
-from pbbench.models import LocalPrior
-from pbbench.models.base import Obs
+from pbbench.models import LocalPrior, Obs
 
 
 @pytest.fixture(autouse=True, scope="module")

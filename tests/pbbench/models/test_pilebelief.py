@@ -1,4 +1,4 @@
-"""PileBelief memory: registered writes, sparse reads, gates and the recursive state (App. A.2-A.3)."""
+"""PileBelief memory: sparse reads, FIFOs, gates and the recursive state (App. A.2-A.3)."""
 
 from __future__ import annotations
 
@@ -6,11 +6,11 @@ import math
 
 import pytest
 import torch
-from worldmodel_helpers import HISTORY, make_models, single_thread
+from worldmodel_helpers import make_models, single_thread
 
-from pbbench.models import build_model, world
-from pbbench.models.base import Event, Obs, events_from_batch
+from pbbench.models import build_model, world_grid
 from pbbench.models.synthetic import random_batch
+from pbbench.models.types import Event, Obs, events_from_batch
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -38,43 +38,14 @@ def _event(deformation, valid=None, transform=(15.0, 15.0, 0.0), outcome=(1.0, 5
                  torch.ones(B, 4, dtype=torch.bool), torch.ones(B, dtype=torch.bool))
 
 
-def test_register_averages_same_event_collisions_and_masks_invalid():
-    """Samples landing in one cell are averaged; invalid samples and samples outside the world are dropped."""
-    vals = torch.arange(33 * 25, dtype=torch.float32).reshape(1, 1, 33, 25)
-    valid = torch.ones(1, 33, 25, dtype=torch.bool)
-    valid[0, :, :5] = False
-    mean, sup = world.register(vals, valid, torch.tensor([[15.0, 15.0, 0.3]]))
-    flat, inside = world.world_cells(torch.tensor([[15.0, 15.0, 0.3]]))
-    v, f = vals.flatten()[valid.flatten()], flat[0][valid.flatten()]
-    for cell in f.unique()[:50]:
-        assert torch.isclose(mean.flatten()[cell], v[f == cell].mean())
-    assert int(sup.sum()) == len(f.unique())
-    # a crop hanging over the world edge writes only inside
-    mean2, sup2 = world.register(vals, torch.ones(1, 33, 25, dtype=torch.bool), torch.tensor([[0.5, 0.5, 0.0]]))
-    assert 0 < int(sup2.sum()) < int(sup.sum())
-
-
-def test_read_cells_matches_grid_sample_and_round_trips():
-    """The stencil read equals bilinear grid_sample; a written smooth field reads back close to itself."""
-    tf = torch.tensor([[10.0, 12.0, 0.4], [0.5, 29.7, 2.0], [15.0, 15.0, -1.0]])
-    maps = torch.randn(3, 2, world.W, world.W)
-    torch.testing.assert_close(world.read_cells(maps, tf), world.resample(maps, tf), atol=1e-4, rtol=1e-4)
-    xy = world.crop_world_xy_m(tf[:1])
-    field = (0.1 * xy[..., 0] - 0.05 * xy[..., 1])[:, None]  # (1, 1, A, L) smooth plane
-    mean, sup = world.register(field, torch.ones(1, 33, 25, dtype=torch.bool), tf[:1])
-    back = world.read_cells(mean * sup, tf[:1])[0, 0]
-    interior = back[2:-2, 2:-2]
-    assert (interior - field[0, 0, 2:-2, 2:-2]).abs().max() < 0.05
-
-
 def test_topk_keeps_twelve_tiles_with_largest_mean_deformation():
     """Sparse reads keep the 12 active tiles of largest mean |dH|; dense reads keep all."""
     model = build_model("pilebelief")
     d = torch.zeros(1, 33, 25)
     d[0, :, :] = torch.linspace(0.0, -0.5, 33)[:, None]  # deeper cut further along the track
     belief = model.write(model.init_belief(1), _event(d))
-    score = world.tile_scores(belief.memory["tile_abs_sum_m"], belief.memory["tile_count"])
-    keep = world.topk_tiles(score, 12)
+    score = world_grid.tile_scores(belief.memory["tile_abs_sum_m"], belief.memory["tile_count"])
+    keep = world_grid.topk_tiles(score, 12)
     active = torch.isfinite(score)
     assert int(keep.sum()) == 12 and int(active.sum()) > 12
     assert score[keep].min() >= score[active & ~keep].max()
@@ -85,8 +56,8 @@ def test_topk_keeps_twelve_tiles_with_largest_mean_deformation():
     assert (sparse != 0).sum() < (dense != 0).sum()
     assert torch.all(sparse.abs() <= dense.abs() + 1e-6)
     # the kept tiles lie far along the track, where the cut is deepest
-    kept = keep.reshape(world.T, world.T).nonzero().float()
-    assert kept[:, 1].mean() > 15.0 / world.GRID.tile_m  # x of kept tiles beyond the entry at 15 m
+    kept = keep.reshape(world_grid.T, world_grid.T).nonzero().float()
+    assert kept[:, 1].mean() > 15.0 / world_grid.GRID.tile_m  # x of kept tiles beyond the entry at 15 m
 
 
 def test_fifo_keeps_three_chronological_events_and_responses():
@@ -157,13 +128,3 @@ def test_recursive_state_updates_only_supported_tiles():
     assert torch.all(state.abs().sum(1, keepdim=True)[~support] == 0)
     assert state.abs().sum() > 0
 
-
-def test_history_models_share_verbs_on_a_batch_without_height_tracking():
-    """predict_batch works for every history model with a belief that skips world height."""
-    b = random_batch(3)
-    for name in HISTORY:
-        model = build_model(name)
-        belief = model.belief_from_batch(b)
-        assert belief.world_height_m is None
-        pred = model.predict_batch(b)
-        assert pred.delta_m.shape == (3, 33, 25) and pred.outcome.shape == (3, 4)

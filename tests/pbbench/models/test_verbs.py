@@ -6,9 +6,9 @@ import pytest
 import torch
 from worldmodel_helpers import HISTORY, NAMES, make_models, single_thread
 
-from pbbench.models import MODELS, build_model, model_class, parameter_counts
-from pbbench.models.base import Event, Obs, events_from_batch, imagined_event, obs_from_batch, render_obs, rollout
+from pbbench.models import MODELS, build_model, model_class, parameter_counts, rollout
 from pbbench.models.synthetic import random_batch
+from pbbench.models.types import Event, Obs, events_from_batch, imagined_event, obs_from_batch, render_obs
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -230,3 +230,14 @@ def test_write_refreshes_and_advances_world_height(models, batch):
     pred = model.predict(Obs(ev.height_m, ev.valid, ev.transform), ev.action, b1)
     b2 = model.write(b1, imagined_event(Obs(ev.height_m, ev.valid, ev.transform), ev.action, pred), imagined=True)
     assert b2.imagined_count.tolist() == [1] * 4 and b2.event_count.tolist() == [2] * 4
+
+
+def test_history_models_share_verbs_on_a_batch_without_height_tracking():
+    """predict_batch works for every history model with a belief that skips world height."""
+    b = random_batch(3)
+    for name in HISTORY:
+        model = build_model(name)
+        belief = model.belief_from_batch(b)
+        assert belief.world_height_m is None
+        pred = model.predict_batch(b)
+        assert pred.delta_m.shape == (3, 33, 25) and pred.outcome.shape == (3, 4)
