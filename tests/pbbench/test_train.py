@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from synthetic_store import structured_store
 
 from pbbench.models import build_model
 from pbbench.models.base import obs_from_batch
-from pbbench.models.synthetic import random_batch, structured_store
+from pbbench.models.synthetic import random_batch
 from pbbench.train import (
     Cache,
     TensorData,
