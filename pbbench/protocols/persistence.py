@@ -15,7 +15,7 @@ from collections.abc import Mapping
 
 import torch
 
-from pbbench.models.base import Obs, events_from_batch
+from pbbench.models import Obs, events_from_batch
 
 
 @torch.no_grad()

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from pbbench.data import to_torch
-from pbbench.models.base import obs_from_batch, rollout
+from pbbench.models import obs_from_batch, rollout
 from pbbench.protocols import metrics, require_store
 from pbdata.dataset import TransitionView
 from pbdata.store import Store

@@ -94,7 +94,7 @@ class WorldMap:
     ``height_m`` (W, W) [m], rows along y: cell ``[iy, ix]`` covers x in [ix c, (ix + 1) c)
     and y in [iy c, (iy + 1) c) for cell size c (0.25 m); NaN where never observed. Each
     valid crop sample goes to its nearest cell, samples of one crop sharing a cell are
-    averaged (as ``pbbench.models.world.register``), later crops overwrite earlier ones, and
+    averaged (as ``pbbench.models.world_grid.register``), later crops overwrite earlier ones, and
     samples outside the 30 x 30 m world are dropped.
     """
 
@@ -308,7 +308,7 @@ def imagine(view, cols: Mapping[str, np.ndarray], first: int, predictor: Predict
     seen take the measured pre-action heights (new terrain comes into view as scanned); cells
     it has seen keep their imagined heights. The predictor reads that imagined crop with a
     history of imagined events (predicted deformation and outcomes, all channels marked
-    measured, as ``pbbench.models.base.imagined_event``), and its dH is written back.
+    measured, as ``pbbench.models.types.imagined_event``), and its dH is written back.
     ``first`` is the record number of the episode's first scoop (row 0 of ``cols``).
     """
     world = WorldMap(grid)
