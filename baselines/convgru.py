@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pbbench.errors import ConfigError
 from pbbench.features import (
     ACTION_FEATURE_COUNT,
     CHANNEL_COUNT,
@@ -67,9 +68,9 @@ class ConvGRUConfig(ModelConfig):
     def __post_init__(self) -> None:
         for name in ("hidden", "width"):
             if not 1 <= getattr(self, name) <= 512:
-                raise ValueError(f"{name} must be in [1, 512], got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be in [1, 512], got {getattr(self, name)}")
         if not self.time_scale_events > 0:
-            raise ValueError(f"time_scale_events must be > 0, got {self.time_scale_events}")
+            raise ConfigError(f"time_scale_events must be > 0, got {self.time_scale_events}")
 
 
 def coordinate_channels(transform: torch.Tensor) -> torch.Tensor:

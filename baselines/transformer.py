@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pbbench.errors import ConfigError
 from pbbench.features import (
     ACTION_FEATURE_COUNT,
     CHANNEL_COUNT,
@@ -71,9 +72,9 @@ class TransformerConfig(ModelConfig):
         for name, lo, hi in (("d_model", 1, 1024), ("heads", 1, 64), ("layers", 1, 32), ("ff", 1, 4096),
                              ("max_events", 1, 1024), ("width", 1, 512)):
             if not lo <= getattr(self, name) <= hi:
-                raise ValueError(f"{name} must be in [{lo}, {hi}], got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be in [{lo}, {hi}], got {getattr(self, name)}")
         if self.d_model % self.heads:
-            raise ValueError(f"d_model must be divisible by heads, got {self.d_model} and {self.heads}")
+            raise ConfigError(f"d_model must be divisible by heads, got {self.d_model} and {self.heads}")
 
 
 class Block(nn.Module):

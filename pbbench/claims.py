@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pbbench.errors import MissingFileError
 from pbbench.leaderboard import git_commit, read_provenance
 from pbbench.stats import t_interval, t_test_p
 
@@ -159,7 +160,7 @@ def write(out_dir: Path, command: str) -> Path:
     out_dir = Path(out_dir)
     boards = {p.stem: read_board(p) for p in sorted(out_dir.glob("*.csv")) if p.stem != "claims"}
     if not boards:
-        raise FileNotFoundError(f"claims: no leaderboard CSVs in {out_dir}; run `pbbench run all` at this scale first")
+        raise MissingFileError(f"claims: no leaderboard CSVs in {out_dir}; run `pbbench run all` at this scale first")
     comps, claims = evaluate(boards)
     with open(out_dir / "claims.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["claim", "table", "comparison", "mean", "low", "high", "n", "p", "verdict"],

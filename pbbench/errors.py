@@ -13,3 +13,11 @@ class RunError(PbbenchError):
 
 class ConfigError(PbbenchError, ValueError):
     """A config field out of range or an unknown config key."""
+
+
+class DataError(PbbenchError, ValueError):
+    """Inputs a protocol cannot score: wrong shapes, no valid cell, unpaired values."""
+
+
+class MissingFileError(PbbenchError, FileNotFoundError):
+    """A checkpoint, leaderboard or prediction file that is not there (or not what it claims to be)."""

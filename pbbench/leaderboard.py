@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pbbench.errors import RunError
 from pbbench.stats import t_interval
 from pbdata import environment
 
@@ -93,7 +94,7 @@ def write(name: str, rows: Sequence[Row], provenance: dict, scale: str, out_dir:
     """Write ``<name>.md`` and ``<name>.csv``; return the markdown path."""
     out = Path(out_dir) if out_dir is not None else output_dir(scale)
     if scale != "paper" and out.resolve() == LEADERBOARDS.resolve():
-        raise ValueError(f"{name}: a {scale}-scale run may not write to leaderboards/; it writes under runs/")
+        raise RunError(f"{name}: a {scale}-scale run may not write to leaderboards/; it writes under runs/")
     out.mkdir(parents=True, exist_ok=True)
     table = [r.summary() for r in rows]
     with open(out / f"{name}.csv", "w", newline="") as f:

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from pbbench.data import to_torch
+from pbbench.errors import MissingFileError
 
 
 class CheckpointPredictor:
@@ -37,12 +38,12 @@ def checkpoint_predictor(path: str | Path, device: str = "cpu") -> CheckpointPre
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such checkpoint; `pbbench run` writes them under "
+        raise MissingFileError(f"{path}: no such checkpoint; `pbbench run` writes them under "
                                 "runs/<scale>/ckpt/<key>/<model>/seed<s>/model.pt")
     try:
         return CheckpointPredictor(path, device)
     except Exception as e:  # a corrupt or foreign file: torch.load, unpickling or format errors
         # torch's own message for a damaged file is long or misleading ("invalid literal for int()"),
         # so name the file, the kind of failure and the fix instead
-        raise ValueError(f"{path}: damaged or not a pbbench checkpoint ({type(e).__name__} while loading it); "
+        raise MissingFileError(f"{path}: damaged or not a pbbench checkpoint ({type(e).__name__} while loading it); "
                          "pass a model.pt that `pbbench run` wrote under runs/<scale>/ckpt/") from None

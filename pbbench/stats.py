@@ -14,6 +14,8 @@ import dataclasses
 import numpy as np
 from scipy import stats as sps
 
+from pbbench.errors import DataError
+
 LEVEL = 0.95
 
 
@@ -38,7 +40,7 @@ class Interval:
 def _values(values, what: str) -> np.ndarray:
     v = np.asarray(values, dtype=np.float64).ravel()
     if v.size == 0:
-        raise ValueError(f"{what}: no values")
+        raise DataError(f"{what}: no values")
     return v
 
 
@@ -72,7 +74,7 @@ def paired_t_interval(a, b, unit: str = "seed", level: float = LEVEL) -> Interva
     """t interval of mean(a - b) over paired units: a[i] and b[i] share seed i and targets."""
     a, b = _values(a, "paired_t_interval"), _values(b, "paired_t_interval")
     if a.shape != b.shape:
-        raise ValueError(f"paired_t_interval: {a.size} values against {b.size}; pairs need equal counts")
+        raise DataError(f"paired_t_interval: {a.size} values against {b.size}; pairs need equal counts")
     return t_interval(a - b, unit=unit, level=level)
 
 

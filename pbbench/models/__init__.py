@@ -26,6 +26,7 @@ import importlib
 from collections.abc import Mapping
 from typing import Any
 
+from pbbench.errors import ConfigError
 from pbbench.models.local import LocalConfig, LocalOutput, LocalPrior
 from pbbench.models.types import Belief, Event, Obs, Prediction, events_from_batch, obs_from_batch
 from pbbench.models.world_model import LocalModel, WorldModel, rollout
@@ -50,7 +51,7 @@ __all__ = [
 def model_class(name: str) -> type[WorldModel]:
     """The class registered under ``name``."""
     if name not in MODELS:
-        raise ValueError(f"unknown model {name!r}; known: {sorted(MODELS)}")
+        raise ConfigError(f"unknown model {name!r}; known: {sorted(MODELS)}")
     module, cls = MODELS[name].split(":")
     return getattr(importlib.import_module(module), cls)
 

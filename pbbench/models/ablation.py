@@ -29,6 +29,7 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
+from pbbench.errors import ConfigError
 from pbbench.features import (
     DELTA_SCALE_M,
     action_features,
@@ -53,7 +54,7 @@ _ARM_VECTOR = {"history": tuple(range(6, 18))}
 def arm_masks(arm: str) -> tuple[torch.Tensor, torch.Tensor]:
     """(12,) map and (18,) vector input masks of ``arm``: its inputs and every earlier arm's."""
     if arm not in ARMS:
-        raise ValueError(f"arm must be one of {ARMS}, got {arm!r}")
+        raise ConfigError(f"arm must be one of {ARMS}, got {arm!r}")
     upto = ARMS[: ARMS.index(arm) + 1]
     maps, vec = torch.zeros(MAP_CHANNELS), torch.zeros(VECTOR_FEATURES)
     vec[:6] = 1.0  # the planned action reaches every arm

@@ -15,6 +15,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from pbbench.errors import ConfigError
 from pbbench.models.local import LocalOutput, pool_features
 from pbbench.models.types import ModelConfig
 
@@ -38,10 +39,10 @@ class ResidualConfig(ModelConfig):
 
     def __post_init__(self) -> None:
         if not 1 <= self.width <= 512:
-            raise ValueError(f"width must be in [1, 512], got {self.width}")
+            raise ConfigError(f"width must be in [1, 512], got {self.width}")
         for name in ("gate_max", "spatial_bound_m", "response_bound_m", "outcome_bound"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
 
 
 class ResidualOutput(NamedTuple):

@@ -21,6 +21,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from pbbench.errors import ConfigError
 from pbbench.features import (
     ACTION_FEATURE_COUNT,
     CHANNEL_COUNT,
@@ -42,7 +43,7 @@ class LocalConfig(ModelConfig):
 
     def __post_init__(self) -> None:
         if not 1 <= self.width <= 512:
-            raise ValueError(f"width must be in [1, 512], got {self.width}")
+            raise ConfigError(f"width must be in [1, 512], got {self.width}")
 
 
 class LocalOutput(NamedTuple):

@@ -37,6 +37,7 @@ from collections.abc import Mapping
 import torch
 from torch import nn
 
+from pbbench.errors import ConfigError
 from pbbench.features import DELTA_SCALE_M, response_features
 from pbbench.models import world_grid
 from pbbench.models.heads import ResidualConfig
@@ -73,12 +74,12 @@ class PileBeliefConfig(ModelConfig):
 
     def __post_init__(self) -> None:
         if self.memory not in MEMORIES:
-            raise ValueError(f"memory must be one of {MEMORIES}, got {self.memory!r}")
+            raise ConfigError(f"memory must be one of {MEMORIES}, got {self.memory!r}")
         for name, lo, hi in (("raw_events", 1, 64), ("response_events", 1, 64), ("topk_tiles", 1, world_grid.T**2),
                              ("width", 1, 512), ("state_channels", 1, 256)):
             v = getattr(self, name)
             if not lo <= v <= hi:
-                raise ValueError(f"{name} must be in [{lo}, {hi}], got {v}")
+                raise ConfigError(f"{name} must be in [{lo}, {hi}], got {v}")
 
 
 TILE_FEATURES = 7  # mean dH / 0.08, mean |dH| / 0.08, support fraction, 4 response features

@@ -21,6 +21,7 @@ from typing import Any, NamedTuple
 
 import torch
 
+from pbbench.errors import ConfigError, DataError
 from pbbench.models import world_grid
 
 # --------------------------------------------------------------------------- inputs
@@ -181,7 +182,7 @@ def fifo_push(fifo: torch.Tensor, item: torch.Tensor, present: torch.Tensor) -> 
 def render_obs(belief: Belief, transform: torch.Tensor) -> Obs:
     """Observation of the accumulated world height at a crop (observation-free rollout)."""
     if belief.world_height_m is None:
-        raise ValueError("belief does not track world height; build it with init_belief(..., track_height=True)")
+        raise DataError("belief does not track world height; build it with init_belief(..., track_height=True)")
     h, inside = world_grid.gather(belief.world_height_m, transform)
     known, _ = world_grid.gather(belief.world_known, transform)
     return Obs(h[:, 0], known[:, 0] & inside, transform)
@@ -203,7 +204,7 @@ class ModelConfig:
         fields = {f.name: f for f in dataclasses.fields(cls)}
         unknown = set(d) - set(fields)
         if unknown:
-            raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
+            raise ConfigError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
         for name, f in fields.items():  # nested configs arrive as dicts
             if isinstance(d.get(name), Mapping) and f.default_factory is not dataclasses.MISSING:
                 d[name] = type(f.default_factory()).from_dict(d[name])

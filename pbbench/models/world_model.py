@@ -27,6 +27,7 @@ from typing import ClassVar
 import torch
 from torch import nn
 
+from pbbench.errors import ConfigError
 from pbbench.models import world_grid
 from pbbench.models.heads import ResidualConfig, ResidualHeads
 from pbbench.models.local import LocalConfig, LocalOutput, LocalPrior
@@ -237,7 +238,7 @@ class WorldModel(nn.Module):
     def set_read_mode(self, mode: str) -> None:
         """'sparse' (TopK tiles) or 'dense' reads; only PileBelief distinguishes them."""
         if mode not in ("sparse", "dense"):
-            raise ValueError(f"read mode must be 'sparse' or 'dense', got {mode!r}")
+            raise ConfigError(f"read mode must be 'sparse' or 'dense', got {mode!r}")
         self.read_mode = mode
 
     def residual_parameters(self) -> list[nn.Parameter]:

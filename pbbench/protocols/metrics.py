@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pbbench.errors import DataError
 from pbdata.utility import utility  # noqa: F401  (re-exported: App. E utility)
 
 J_HEIGHT_SCALE_M = 0.08
@@ -20,7 +21,7 @@ def height_mae_m(pred_m: np.ndarray, target_m: np.ndarray, valid: np.ndarray) ->
     """Mean |error| over valid cells pooled across targets; (B, A, L) each."""
     v = valid.astype(bool)
     if not v.any():
-        raise ValueError("height_mae_m: no valid cell")
+        raise DataError("height_mae_m: no valid cell")
     return float(np.abs(pred_m - target_m)[v].mean())
 
 
@@ -111,7 +112,7 @@ def within_group_joint_error(delta_m: np.ndarray, target_delta_m: np.ndarray, ta
     mh = within_group_mask(groups, target_valid)  # (B, A, L)
     mr = within_group_mask(groups, target_measured)  # (B, 4)
     if not mh.any():
-        raise ValueError("within_group_joint_error: no cell valid in every member of a group of two or more")
+        raise DataError("within_group_joint_error: no cell valid in every member of a group of two or more")
     e_h = height_mae_m(group_mean_corrected(delta_m, target_delta_m, groups, mh), target_delta_m, mh)
     e_r = outcome_mae(group_mean_corrected(outcome, target_outcome, groups, mr), target_outcome, mr)
     return joint_error(e_h, e_r)

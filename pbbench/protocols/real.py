@@ -26,6 +26,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from pbbench.errors import DataError
 from pbbench.protocols.metrics import joint_error_real, target_height_mae_m
 from pbdata.dataset import TransitionView
 
@@ -56,7 +57,7 @@ class RealView(TransitionView):
         if history is not None:
             history = np.asarray(history, dtype=np.int64)
             if history.shape != self.history.shape:
-                raise ValueError(f"history must have shape {self.history.shape}, got {history.shape}")
+                raise DataError(f"history must have shape {self.history.shape}, got {history.shape}")
             self.history = history
 
     def batch(self, rows) -> dict[str, np.ndarray]:
@@ -133,7 +134,7 @@ def shuffled_history(view: TransitionView, pool: TransitionView | None = None) -
 def segment_mean(errors: pd.DataFrame, metric: str) -> float:
     """Mean of ``metric`` within each segment (``episode_id``), then equally over segments."""
     if errors.empty:
-        raise ValueError("segment_mean: no targets")
+        raise DataError("segment_mean: no targets")
     return float(errors.groupby("episode_id", sort=True)[metric].mean().mean())
 
 

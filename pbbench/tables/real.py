@@ -23,6 +23,7 @@ import pandas as pd
 
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
+from pbbench.errors import ConfigError
 from pbbench.protocols import real
 from pbbench.protocols.metrics import J_REAL_HEIGHT_SCALE_M, J_REAL_VOLUME_SCALE_M3
 from pbdata.errors import StoreError
@@ -71,7 +72,7 @@ def capacity_width(pilebelief_params: int) -> int:
 
     lo, hi = 1, 512
     if size(hi) < pilebelief_params:
-        raise ValueError(f"no Local width up to 512 reaches {pilebelief_params} parameters")
+        raise ConfigError(f"no Local width up to 512 reaches {pilebelief_params} parameters")
     while lo < hi:
         mid = (lo + hi) // 2
         lo, hi = (mid + 1, hi) if size(mid) < pilebelief_params else (lo, mid)
