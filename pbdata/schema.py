@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from pbdata.config import Config
 from pbdata.errors import SchemaError
 
 SCHEMA_VERSION = "1.0"
@@ -46,7 +47,7 @@ CANDIDATE_COUNT = 7  # feasible candidates per decision state (paper App. E)
 
 
 @dataclasses.dataclass(frozen=True)
-class CropGrid:
+class CropGrid(Config):
     """Geometry of the action-frame crop and the world map (paper App. A.1-A.2)."""
 
     u0_m: float = -1.0
@@ -73,16 +74,6 @@ class CropGrid:
     @property
     def world_cells(self) -> int:
         return int(round(self.world_size_m / self.world_cell_m))
-
-    def to_dict(self) -> dict[str, float]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> CropGrid:
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise SchemaError(f"CropGrid: unknown keys {sorted(unknown)}")
-        return cls(**d)
 
 
 @dataclasses.dataclass(frozen=True)

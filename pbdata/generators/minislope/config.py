@@ -5,7 +5,7 @@ ranges, the bucket, relaxation, failure, measurement and sensing settings. Every
 has its unit in its name and a docstring; ``__post_init__`` validates with messages like
 ``ValueError("depth_m must be in (0, 1.2], got 3.0")``. ``to_dict()`` gives JSON-able
 nested dicts (tuples become lists) and ``from_dict()`` rebuilds the config, raising on
-unknown keys, so the final config can be stored with every dataset.
+unknown keys (both from ``pbdata.config.Config``), so the final config can be stored with every dataset.
 
 Range fields are ``(low, high)`` pairs; a world draws its value uniformly from the range.
 """
@@ -13,11 +13,10 @@ Range fields are ``(low, high)`` pairs; a world draws its value uniformly from t
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
-from typing import Any
 
-from pbdata.generators._checks import check_in as _in
-from pbdata.generators._checks import check_range as _range
+from pbdata.config import Config
+from pbdata.config import check_in as _in
+from pbdata.config import check_range as _range
 
 GEOMETRY_KINDS = ("heap", "ramp", "ridge", "face")
 Q_REGIONS = ("footprint", "crop")
@@ -324,7 +323,7 @@ class SensingConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class MiniSlopeConfig:
+class MiniSlopeConfig(Config):
     """Everything that defines a MiniSlope run; stored with every dataset made from it."""
 
     world: WorldConfig = dataclasses.field(default_factory=WorldConfig)
@@ -347,40 +346,3 @@ class MiniSlopeConfig:
             value = getattr(self, f.name)
             if not isinstance(value, f.default_factory):  # type: ignore[misc]
                 raise ValueError(f"{f.name} must be a {f.default_factory.__name__}, got {type(value).__name__}")
-
-    def to_dict(self) -> dict[str, Any]:
-        """Nested JSON-able dict (tuples become lists)."""
-        return _to_dict(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> MiniSlopeConfig:
-        """Inverse of ``to_dict``; unknown keys at any level raise ValueError; missing keys take defaults."""
-        return _from_dict(cls, d, "MiniSlopeConfig")
-
-
-def _to_dict(obj: Any) -> Any:
-    if dataclasses.is_dataclass(obj):
-        return {f.name: _to_dict(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, tuple):
-        return [_to_dict(v) for v in obj]
-    return obj
-
-
-def _from_dict(cls: type, d: Mapping[str, Any], where: str) -> Any:
-    if not isinstance(d, Mapping):
-        raise ValueError(f"{where} must be a mapping, got {type(d).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(d) - set(fields))
-    if unknown:
-        raise ValueError(f"{where}: unknown keys {unknown}")
-    defaults = cls()
-    kwargs: dict[str, Any] = {}
-    for name, value in d.items():
-        default = getattr(defaults, name)
-        if dataclasses.is_dataclass(default):
-            kwargs[name] = _from_dict(type(default), value, f"{where}.{name}")
-        elif isinstance(default, tuple):
-            kwargs[name] = tuple(value)
-        else:
-            kwargs[name] = value
-    return cls(**kwargs)

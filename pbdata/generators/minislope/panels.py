@@ -49,10 +49,10 @@ import math
 
 import numpy as np
 
+from pbdata.scale import Scale
 from pbdata.utility import utility
 
 PANELS = ("sequential", "ablation", "tiles", "rollout", "decision", "revisit", "ambiguity")
-SCALES = ("smoke", "paper", "large")
 REFERENCE_DENSITIES_KG_M3 = (1400, 1475, 1550, 1625, 1700, 1775, 1850)
 GROUP_SIZE = 4
 HISTORY_SCOOPS = 3
@@ -79,6 +79,13 @@ SMOKE_SIZES: dict[str, dict[str, int]] = {
     "decision": {"train": 8, "calibration": 4, "val": 4},
     "revisit": {"train": 6, "val": 2},
     "ambiguity": {"val": 1},
+}
+LARGE_FACTOR = 10  # --scale large: 10x the paper's targets (the ambiguity panel stays one pair)
+SIZES: dict[Scale, dict[str, dict[str, int]]] = {
+    Scale.SMOKE: SMOKE_SIZES,
+    Scale.PAPER: PAPER_SIZES,
+    Scale.LARGE: {panel: {k: v * (1 if panel == "ambiguity" else LARGE_FACTOR) for k, v in split.items()}
+                  for panel, split in PAPER_SIZES.items()},
 }
 PANEL_CODE = {name: i + 1 for i, name in enumerate(PANELS)}
 
@@ -114,16 +121,11 @@ HISTORY_DRAWS = 150  # draws per history action before the one with the fewest c
 ROLLOUT_MEASURED = 3  # measured scoops before each rollout starts: the belief carries their evidence
 
 
-def sizes(panel: str, scale: str) -> dict[str, int]:
+def sizes(panel: str, scale: Scale | str) -> dict[str, int]:
     """Targets per split for ``panel`` at ``scale``."""
     if panel not in PANELS:
         raise ValueError(f"panel must be one of {PANELS}, got {panel!r}")
-    if scale not in SCALES:
-        raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
-    if scale == "smoke":
-        return dict(SMOKE_SIZES[panel])
-    factor = 10 if scale == "large" and panel != "ambiguity" else 1
-    return {k: v * factor for k, v in PAPER_SIZES[panel].items()}
+    return dict(SIZES[Scale.parse(scale)][panel])
 
 
 def hidden_fields(candidates: bool, counterfactual: bool = False) -> dict[str, tuple[str, tuple[int, ...]]]:
@@ -145,7 +147,8 @@ def material_group(density_kg_m3: float) -> int:
     return int(min(REFERENCE_DENSITIES_KG_M3, key=lambda d: abs(d - density_kg_m3)))
 
 
-def plan(panel: str, scale: str = "smoke", seed: int = 0, cfg=None, split_sizes: dict[str, int] | None = None):
+def plan(panel: str, scale: Scale | str = Scale.SMOKE, seed: int = 0, cfg=None,
+         split_sizes: dict[str, int] | None = None):
     """The generation plan of one panel (module docstring); ``split_sizes`` overrides the
     scale's targets per split (recorded in the config, so resume and hashes stay exact)."""
     from pbdata.generate import Plan
@@ -153,6 +156,7 @@ def plan(panel: str, scale: str = "smoke", seed: int = 0, cfg=None, split_sizes:
 
     if not isinstance(seed, int) or seed < 0:  # numpy seeds the unit generators with non-negative ints
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    scale = Scale.parse(scale)
     cfg = cfg or MiniSlopeConfig()
     split_sizes = dict(split_sizes) if split_sizes is not None else sizes(panel, scale)
     units, per_unit = _units(panel, split_sizes)
@@ -165,7 +169,7 @@ def plan(panel: str, scale: str = "smoke", seed: int = 0, cfg=None, split_sizes:
 
     return Plan(
         generator=f"minislope/{panel}",
-        config={"panel": panel, "scale": scale, "seed": seed, "sizes": split_sizes, "minislope": cfg.to_dict()}
+        config={"panel": panel, "scale": scale.value, "seed": seed, "sizes": split_sizes, "minislope": cfg.to_dict()}
         | ({"rollout_measured": ROLLOUT_MEASURED} if panel == "rollout" else {}),
         unit_count=len(units),
         record_count=_record_count(panel, units),

@@ -4,22 +4,23 @@
 controller, the active-region rule and the collection table. Every field carries its unit
 in its name and a docstring; ``__post_init__`` validates with messages naming the field and
 its bad value. ``to_dict()`` gives JSON-able nested dicts and ``from_dict()`` rebuilds the
-config, raising on unknown keys, so the exact config is stored with every dataset.
+config, raising on unknown keys (both from ``pbdata.config.Config``), so the exact config is
+stored with every dataset.
 
-``config_for_scale(scale)`` returns the preset of ``--scale smoke|paper|large``.
+``config_for_scale(scale)`` returns the preset of ``--scale smoke|paper|large`` (``PRESETS``).
 Range fields are ``(low, high)`` pairs; a scene or scoop draws uniformly from the range.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable
 from typing import Any
 
-from pbdata.generators._checks import check_in as _in
-from pbdata.generators._checks import check_range as _range
-
-SCALES = ("smoke", "paper", "large")
+from pbdata.config import Config
+from pbdata.config import check_in as _in
+from pbdata.config import check_range as _range
+from pbdata.scale import Scale
 
 
 @dataclasses.dataclass(frozen=True)
@@ -293,11 +294,11 @@ class SegmentSpec:
 
 
 @dataclasses.dataclass(frozen=True)
-class MpmConfig:
+class MpmConfig(Config):
     """Everything one ``pbdata generate mpm`` run needs; stored in the store's attributes."""
 
-    scale: str = "paper"
-    """Preset name this config came from."""
+    scale: Scale = Scale.PAPER
+    """Preset this config came from (a name is parsed into a ``Scale``)."""
     seed: int = 0
     """Generation seed: scene seeds and scoop draws derive from it."""
     solver: SolverConfig = SolverConfig()
@@ -317,8 +318,7 @@ class MpmConfig:
     (granular flow is chaotic; the solver's convergence test spans the whole model)."""
 
     def __post_init__(self) -> None:
-        if self.scale not in SCALES:
-            raise ValueError(f"scale must be one of {SCALES}, got {self.scale!r}")
+        object.__setattr__(self, "scale", Scale.parse(self.scale))
         if not isinstance(self.seed, int) or self.seed < 0:  # numpy SeedSequence entropy is non-negative
             raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
         if not isinstance(self.scenes_per_batch, int) or not 1 <= self.scenes_per_batch <= 64:
@@ -332,43 +332,10 @@ class MpmConfig:
                 raise ValueError(f"segments[{i}].scoop_count must be >= 1, got {s.scoop_count}")
             _in(f"segments[{i}].task_side_m", s.task_side_m, 1.0, 30.0)
 
-    def to_dict(self) -> dict[str, Any]:
-        return json_ready(dataclasses.asdict(self))
-
     def batches(self) -> list[tuple[int, ...]]:
         """The work units: consecutive segment numbers, ``scenes_per_batch`` at a time."""
         n, k = len(self.segments), self.scenes_per_batch
         return [tuple(range(b, min(b + k, n))) for b in range(0, n, k)]
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> MpmConfig:
-        subs = {"solver": SolverConfig, "scene": SceneConfig, "bucket": BucketConfig,
-                "controller": ControllerConfig, "active": ActiveConfig}
-        _no_unknown(cls, d, "MpmConfig")
-        kw: dict[str, Any] = {}
-        for k, v in d.items():
-            if k in subs:
-                _no_unknown(subs[k], v, k)
-                kw[k] = subs[k](**{n: tuple(x) if isinstance(x, list) else x for n, x in v.items()})
-            elif k == "segments":
-                kw[k] = tuple(SegmentSpec(**s) for s in v)
-            else:
-                kw[k] = v
-        return cls(**kw)
-
-
-def _no_unknown(cls, d: Mapping[str, Any], where: str) -> None:
-    unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-    if unknown:
-        raise ValueError(f"{where}: unknown keys {sorted(unknown)}")
-
-
-def json_ready(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {k: json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_ready(v) for v in obj]
-    return obj
 
 
 def paper_segments() -> tuple[SegmentSpec, ...]:
@@ -417,29 +384,41 @@ def smoke_segments() -> tuple[SegmentSpec, ...]:
     )
 
 
-def config_for_scale(scale: str, seed: int = 0, **overrides: Any) -> MpmConfig:
+def _smoke_config(seed: int) -> MpmConfig:
+    """Tiny piles, rigid-plastic, two short segments: CPU minutes."""
+    return MpmConfig(
+        scale=Scale.SMOKE,
+        seed=seed,
+        solver=SolverConfig(rigid_plastic=True),
+        scene=SceneConfig(task_side_m=2.8, heap_count=(1, 1), heap_height_m=(0.6, 0.6), crest_flat_m=(0.15, 0.2),
+                          edge_clear_m=0.3, settle_min_s=0.3, settle_max_s=3.0),
+        controller=ControllerConfig(travel_m=(0.5, 0.7), depth_m=(0.2, 0.3), speed_mps=(0.8, 1.0),
+                                    curl_deg=(70.0, 80.0), entry_height_m=(0.2, 0.3), heading_spread_deg=20.0,
+                                    lateral_spread_m=0.3, approach_distance_m=0.15, approach_speed_mps=1.0,
+                                    penetration_speed_mps=0.8, curl_rate_dps=200.0, lift_m=0.5,
+                                    lift_speed_mps=1.0, hold_s=0.15, retreat_m=0.25, retreat_speed_mps=1.0,
+                                    accel_mps2=6.0, accel_dps2=1000.0, post_settle_s=0.1),
+        segments=smoke_segments(),
+    )
+
+
+def _paper_config(seed: int) -> MpmConfig:
+    """The App. C collection with the default numerics."""
+    return MpmConfig(scale=Scale.PAPER, seed=seed, segments=paper_segments())
+
+
+def _large_config(seed: int) -> MpmConfig:
+    """Ten copies of the paper collection on fresh piles (scene indices offset by 1000 per copy)."""
+    base = paper_segments()
+    segs = tuple(dataclasses.replace(s, scene_index=s.scene_index + 1000 * k) for k in range(10) for s in base)
+    return MpmConfig(scale=Scale.LARGE, seed=seed, segments=segs)
+
+
+PRESETS: dict[Scale, Callable[[int], MpmConfig]] = {
+    Scale.SMOKE: _smoke_config, Scale.PAPER: _paper_config, Scale.LARGE: _large_config}
+
+
+def config_for_scale(scale: Scale | str, seed: int = 0, **overrides: Any) -> MpmConfig:
     """The preset of ``--scale``: smoke (tiny piles, CPU, minutes), paper (App. C sizes), large (10x)."""
-    if scale == "smoke":
-        cfg = MpmConfig(
-            scale="smoke",
-            seed=seed,
-            solver=SolverConfig(rigid_plastic=True),
-            scene=SceneConfig(task_side_m=2.8, heap_count=(1, 1), heap_height_m=(0.6, 0.6), crest_flat_m=(0.15, 0.2),
-                              edge_clear_m=0.3, settle_min_s=0.3, settle_max_s=3.0),
-            controller=ControllerConfig(travel_m=(0.5, 0.7), depth_m=(0.2, 0.3), speed_mps=(0.8, 1.0),
-                                        curl_deg=(70.0, 80.0), entry_height_m=(0.2, 0.3), heading_spread_deg=20.0,
-                                        lateral_spread_m=0.3, approach_distance_m=0.15, approach_speed_mps=1.0,
-                                        penetration_speed_mps=0.8, curl_rate_dps=200.0, lift_m=0.5,
-                                        lift_speed_mps=1.0, hold_s=0.15, retreat_m=0.25, retreat_speed_mps=1.0,
-                                        accel_mps2=6.0, accel_dps2=1000.0, post_settle_s=0.1),
-            segments=smoke_segments(),
-        )
-    elif scale == "paper":
-        cfg = MpmConfig(scale="paper", seed=seed, segments=paper_segments())
-    elif scale == "large":
-        base = paper_segments()
-        segs = tuple(dataclasses.replace(s, scene_index=s.scene_index + 1000 * k) for k in range(10) for s in base)
-        cfg = MpmConfig(scale="large", seed=seed, segments=segs)
-    else:
-        raise ValueError(f"scale must be one of {SCALES}, got {scale!r}")
+    cfg = PRESETS[Scale.parse(scale)](seed)
     return dataclasses.replace(cfg, **overrides) if overrides else cfg

@@ -40,13 +40,13 @@ import math
 import re
 import sys
 from collections import Counter
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
+from pbdata.config import Config
 from pbdata.loaders.scans import grid as G
 from pbdata.loaders.scans import icp as I
 from pbdata.loaders.scans.errors import ScanError
@@ -75,7 +75,7 @@ _MEASURED = ("peak_force_kn", "boundary_flow_m3", "failure_volume_m3")
 
 
 @dataclasses.dataclass(frozen=True)
-class ImportConfig:
+class ImportConfig(Config):
     """Everything that decides an import's records besides the folder; stored in the store's config."""
 
     grid: G.GridConfig = dataclasses.field(default_factory=G.GridConfig)
@@ -97,23 +97,6 @@ class ImportConfig:
         shares = tuple(self.split_segments)
         if len(shares) != 3 or any(s < 0 for s in shares) or sum(shares) <= 0:
             raise ValueError(f"split_segments must be three shares >= 0 (train, dev, heldout), got {shares!r}")
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self) | {"split_segments": list(self.split_segments)}
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> ImportConfig:
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"ImportConfig: unknown keys {sorted(unknown)}")
-        d = dict(d)
-        if "grid" in d:
-            d["grid"] = G.GridConfig(**d["grid"])
-        if "icp" in d:
-            d["icp"] = I.IcpConfig(**d["icp"])
-        if "split_segments" in d:
-            d["split_segments"] = tuple(d["split_segments"])
-        return cls(**d)
 
 
 @dataclasses.dataclass
