@@ -9,9 +9,14 @@ import argparse
 import json
 import sys
 
+from pbdata.config import add_flags, flag_values
 from pbdata.errors import PbdataError
+from pbdata.loaders.scans.grid import GridConfig
+from pbdata.loaders.scans.icp import IcpConfig
+from pbdata.loaders.scans.importer import ImportConfig
+from pbdata.loaders.scans.render import ScannerConfig
+from pbdata.scale import Scale
 
-SCALES = ("smoke", "paper", "large")
 EXIT_PARTIAL = 3  # `pbdata validate`: valid records, but fewer units than planned (1 is damage, 2 usage)
 
 
@@ -75,15 +80,9 @@ def _scan_parsers(sub) -> None:
     mode = imp.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true", help="continue an interrupted import made with the same flags")
     mode.add_argument("--overwrite", action="store_true", help="replace an existing pbdata store at --out")
-    imp.add_argument("--statistic", default="mean",
-                     help="cell height from its points: max, min, mean, median or pNN, e.g. p90 (default mean)")
-    imp.add_argument("--min-points", type=_positive, default=1, help="points a cell needs to be valid (default 1)")
-    imp.add_argument("--outlier-k", type=float, default=3.5,
-                     help="per-cell robust z-score cut-off, |z - median| > k * 1.4826 MAD (default 3.5; 0: off)")
-    imp.add_argument("--icp", action="store_true", help="refine each post scan onto its pre scan outside the dig footprint")
-    imp.add_argument("--source", default="real", help="source label of the records (default real)")
-    imp.add_argument("--split-seed", type=_non_negative, default=0,
-                     help="seed of the train/dev/heldout segment split (a manifest split column fixes it instead)")
+    add_flags(imp, GridConfig, "statistic", "min_points", "outlier_k", types={"min_points": _positive})
+    add_flags(imp, IcpConfig, "enabled", flags={"enabled": "--icp"})
+    add_flags(imp, ImportConfig, "source", "split_seed", types={"split_seed": _non_negative})
     imp.add_argument("--split-segments", default="32:8:20", metavar="TRAIN:DEV:HELDOUT",
                      help="relative segment shares of the split (default 32:8:20, the paper's)")
     imp.add_argument("--workers", type=_positive, default=None, help="processes gridding segments (default: one per core)")
@@ -103,18 +102,15 @@ def _scan_parsers(sub) -> None:
     ren.add_argument("--formats", default="las,ply,e57",
                      help="comma-separated formats used in turn, record by record: las, laz, ply, e57, xyz, csv")
     ren.add_argument("--max-segments", type=_positive, default=None, help="render only the first N segments")
-    ren.add_argument("--angular-step-deg", type=float, default=0.3, help="angle between rays (default 0.3)")
-    ren.add_argument("--range-noise-m", type=float, default=0.005, help="range noise s.d. (default 0.005)")
-    ren.add_argument("--dropout", type=float, default=0.05, help="probability a return is lost (default 0.05)")
-    ren.add_argument("--registration-error-m", type=float, default=0.02,
-                     help="s.d. of each scan's registration error per axis (default 0.02)")
+    add_flags(ren, ScannerConfig, "angular_step_deg", "range_noise_m", "dropout", "registration_error_m")
     ren.add_argument("--overwrite", action="store_true", help="replace an earlier render at --out")
     ren.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 
 def _common_generate_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="path of the zarr store to write")
-    p.add_argument("--scale", choices=SCALES, default="smoke", help="smoke (seconds), paper (paper sizes), large (10x)")
+    p.add_argument("--scale", choices=Scale.choices(), default=Scale.SMOKE.value,
+                   help="smoke (seconds), paper (paper sizes), large (10x)")
     p.add_argument("--seed", type=_non_negative, default=0,
                    help="generation seed, an integer >= 0 (same seed -> same content hash)")
     mode = p.add_mutually_exclusive_group()
@@ -285,8 +281,7 @@ def _run_scans(args: argparse.Namespace) -> int:
 
     if args.command == "render-scans":
         try:
-            cfg = scans.ScannerConfig(angular_step_deg=args.angular_step_deg, range_noise_m=args.range_noise_m,
-                                      dropout=args.dropout, registration_error_m=args.registration_error_m)
+            cfg = ScannerConfig(**flag_values(ScannerConfig, args))
         except ValueError as e:
             raise scans.ScanError(f"render-scans: {e}") from None
         formats = tuple(f.strip().lower() for f in args.formats.split(",") if f.strip())
@@ -310,10 +305,8 @@ def _run_scans(args: argparse.Namespace) -> int:
         raise scans.ScanError(f"--split-segments: expected three integers TRAIN:DEV:HELDOUT, e.g. 32:8:20, got "
                               f"{args.split_segments!r}") from None
     try:
-        cfg = scans.ImportConfig(
-            grid=scans.GridConfig(statistic=args.statistic, min_points=args.min_points, outlier_k=args.outlier_k),
-            icp=scans.IcpConfig(enabled=args.icp), source=args.source, split_seed=args.split_seed,
-            split_segments=shares)
+        cfg = ImportConfig(grid=GridConfig(**flag_values(GridConfig, args)), icp=IcpConfig(**flag_values(IcpConfig, args)),
+                           split_segments=shares, **flag_values(ImportConfig, args))
     except ValueError as e:
         raise scans.ScanError(f"import-scans: {e}") from None
     mode = "resume" if args.resume else "overwrite" if args.overwrite else "create"
