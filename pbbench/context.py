@@ -19,6 +19,7 @@ import numpy as np
 
 from pbbench.leaderboard import RUNS
 from pbbench.protocols import require_store
+from pbbench.train import load_or_train
 from pbdata.errors import PbdataError
 from pbdata.store import Store
 
@@ -172,19 +173,9 @@ class RunContext:
     def trained(self, panel: str, split: str, seed: int, window: str = "all", k: int = 3,
                 models: Sequence[str] = ("local", "pilebelief", "convgru", "transformer"), **overrides) -> dict:
         """Models trained on ``panel``/``split`` with ``seed``; loaded from checkpoints when cached."""
-        from pbbench.train import TensorData, load_checkpoint, train_models
-        from pbdata.dataset import TransitionView
-
         cfg = self.train_config(seed, models=tuple(models), **overrides)
-        store = self.store(panel)
-        recs = self.records(panel, split)
-        key = key_of(store.content_hash, recs.tolist(), window, k, cfg.key_dict())
-        base = self.root / self.scale / "ckpt" / key
-        paths = {m: base / m / f"seed{seed}" / "model.pt" for m in models}
-        if all(p.exists() for p in paths.values()):
-            return {m: load_checkpoint(p, self.device)[0] for m, p in paths.items()}
-        view = TransitionView(store, recs, window=window, k=k)
-        return train_models(cfg, TensorData.from_view(view, self.device), out_dir=base)
+        return load_or_train(self.store(panel), self.records(panel, split), cfg, self.root / self.scale / "ckpt",
+                             window, k)
 
     def view(self, panel: str, split: str, window: str = "all", k: int = 3):
         from pbdata.dataset import TransitionView

@@ -1,7 +1,8 @@
 """Offline decision: regret, Top-1, pairwise over 7 candidates (paper App. E).
 
-A head per world model is trained on the training states, calibrated on the calibration
-states and evaluated on the validation states; candidates of a state read one pre-action belief.
+A head per world model (``pbbench.models.decision_head``) is trained on the training states and
+calibrated on the calibration states (``pbbench.train.train_decision_head``, ``calibrate``), then
+evaluated here on the validation states; candidates of a state read one pre-action belief.
 """
 
 from __future__ import annotations
@@ -10,8 +11,22 @@ import numpy as np
 import torch
 
 from pbbench.data import to_torch
-from pbbench.decision import DecisionConfig, calibrate, evaluate_head, features_from_batch, train_decision_head
+from pbbench.models.decision_head import DecisionConfig, DecisionFeatures, DecisionHead, features_from_batch
+from pbbench.protocols.metrics import decision_scores
+from pbbench.train import calibrate, train_decision_head
 from pbdata.dataset import TransitionView
+from pbdata.utility import utility
+
+
+def decision_metrics(score: torch.Tensor, util: torch.Tensor) -> dict[str, float]:
+    """Regret, top-1 accuracy and pairwise ordering accuracy of scores (B, C) against utilities (B, C)."""
+    return decision_scores(score.detach().cpu().numpy(), util.detach().cpu().numpy())
+
+
+@torch.no_grad()
+def evaluate_head(head: DecisionHead, feats: DecisionFeatures, candidate_outcome: torch.Tensor) -> dict[str, float]:
+    """Regret, top-1 and pairwise accuracy of the head's choices against simulated outcomes (B, C, 4)."""
+    return decision_metrics(head(feats).score, utility(candidate_outcome, feats.action))
 
 
 def _features(model, view: TransitionView, device: str, intervene=None):

@@ -3,8 +3,8 @@ over the scene groups of each material, then over materials; paired bootstrap ov
 
 Inputs are per-target absolute errors with their grouping columns; outputs are plain floats,
 so the same functions serve table4 (all held-out targets), table7 (per material), table8
-(the second collection wave) and table9 (15 m scenes). The models and folds live with the
-MPM tables (issue 7).
+(the second collection wave) and table9 (15 m scenes). Each fold's models are trained by
+``pbbench.train.mpm.train_fold``; the folds themselves are the MPM tables' (``pbbench.mpm_tables``).
 """
 
 from __future__ import annotations
@@ -15,9 +15,13 @@ import numpy as np
 import pandas as pd
 import torch
 
+from pbbench.data import to_torch
+from pbbench.features import crop_uv_m
 from pbbench.protocols import require_store
 from pbbench.protocols.metrics import target_height_mae_m
 from pbbench.stats import paired_bootstrap_ci
+from pbbench.train.mpm import K
+from pbdata.dataset import TransitionView
 
 GROUP_COLUMNS = ("material_group", "source", "scenario", "scene_seed")
 """A scene-seed group: the targets of one pile (source, scenario, scene seed) of one material."""
@@ -63,25 +67,7 @@ def target_mask(index: pd.DataFrame, subset: Mapping[str, object] | None = None)
     return keep.to_numpy()
 
 
-# ---------------------------------------------------------------- models, folds and per-target errors
-
-MPM_TRAIN = {
-    # App. C.2: 80 epochs, batch 16, AdamW 2e-4, weight decay 1e-5, clip 5, final epoch; MAE
-    # scales 0.1 m, 0.2 m3, 20 kN (L1: smooth-L1 with a tiny beta); no matched groups in MPM
-    "models": ("local", "pilebelief"), "local_epochs": 80, "residual_epochs": 80, "rollout_epochs": 0,
-    "local_lr": 2e-4, "residual_lr": 2e-4, "batch_size": 16, "weight_decay": 1e-5, "grad_clip": 5.0,
-    "outcome_norm": "fixed", "outcome_scales": (0.2, 20.0, 0.2, 0.2), "height_loss_scale_m": 0.1,
-    "smooth_l1_beta": 1e-3, "matched_weight": 0.0,
-}
-MPM_MODEL = {
-    # the recursive state: 32 channels on the 1 m tile grid (30 x 30 here; the paper's MPM grid is
-    # 32 x 32), one raw event; output bounds 0.18 / 0.12 m
-    "recursive": True, "raw_events": 1, "state_channels": 32,
-    "residual": {"spatial_bound_m": 0.18, "response_bound_m": 0.12},
-}
-CONDITIONS = {"Local": "none", "Fixed first three": "first", "Recent three": "recent"}
-"""Table rows -> history window (k = 3); Local is the prior with empty memory."""
-K = 3
+# ---------------------------------------------------------------- per-target errors
 
 
 def in_view(batch: dict) -> dict:
@@ -92,8 +78,6 @@ def in_view(batch: dict) -> dict:
     A history sample [a, l] of event k lies at u_a, v_l in that event's action frame; it is
     kept when its world position falls inside the current crop (u in [-1, 4] m, |v| <= 2.5 m).
     """
-    from pbbench.features import crop_uv_m
-
     t, h = batch["transform"].float(), batch["hist_transform"].float()  # (B, 3), (B, K, 3)
     u, v = crop_uv_m(t.device)  # (A, 1), (1, L)
     ch, sh = torch.cos(h[..., 2])[..., None, None], torch.sin(h[..., 2])[..., None, None]  # (B, K, 1, 1)
@@ -109,43 +93,12 @@ def in_view(batch: dict) -> dict:
                                                       torch.zeros_like(batch["hist_deformation_m"]))}
 
 
-def train_fold(store, train_records: np.ndarray, seed: int, device: str = "cpu", epoch_scale: float = 1.0,
-               out_dir=None) -> dict:
-    """Local, Fixed first three and Recent three for one fold: one local prior, then the recursive
-    PileBelief trained twice around it from the same initialisation and batch order, once per window.
-    Checkpoints go to ``out_dir/<condition>/seed<s>/model.pt`` when given."""
-    from pathlib import Path
-
-    from pbbench.train import TensorData, TrainConfig, configure_torch, save_checkpoint, train_history, train_local
-    from pbdata.dataset import TransitionView
-
-    require_store(store, "mpm/", "the MPM protocol", whole=False)  # a partial one scores under runs/ only
-    cfg = TrainConfig(seed=seed, device=device, epoch_scale=epoch_scale, model_configs={"pilebelief": MPM_MODEL},
-                      **MPM_TRAIN)
-    configure_torch(cfg)
-    views = {w: TransitionView(store, train_records, window=w, k=K) for w in ("first", "recent")}
-    data = {w: TensorData.from_view(v, device) for w, v in views.items()}
-    local, _ = train_local(data["recent"], cfg)  # current inputs only: the window does not matter
-    models = {"Local": local}
-    for label, w in CONDITIONS.items():
-        if w != "none":
-            models[label], _ = train_history("pilebelief", local.prior, data[w], cfg)
-    if out_dir is not None:
-        for label, m in models.items():
-            save_checkpoint(Path(out_dir) / label.replace(" ", "_") / f"seed{seed}" / "model.pt", m, cfg,
-                            {"train_records": len(train_records)})
-    return models
-
-
 @torch.no_grad()
 def target_errors(model, store, records: np.ndarray, window: str, device: str = "cpu",
                   intervene=None, index: pd.DataFrame | None = None) -> pd.DataFrame:
     """Per-target errors with GROUP_COLUMNS: height_mm (valid-cell MAE), V_l, F_kn.
 
     index: ``store.index()`` when the caller has it (saves re-reading the store)."""
-    from pbbench.data import to_torch
-    from pbdata.dataset import TransitionView
-
     require_store(store, "mpm/", "the MPM protocol", whole=False)  # a partial one scores under runs/ only
     model.eval()
     view = TransitionView(store, records, window=window, k=K)

@@ -15,12 +15,13 @@ for Local). The head scores
 
 where context is the candidate's action features and their deviation from the state's
 candidate mean, and [V_hat, F_hat, R_hat] come from an auxiliary outcome head. Training
+(``pbbench.train.train_decision_head``, loss ``pbbench.train.losses.decision_loss``)
 combines utility regression, best-candidate classification (softmax over candidates),
 auxiliary outcome regression and a paired loss asking the correct history to classify
-better than a wrong one (another state's history). ``calibrate`` fits the two penalty
-scales on calibration states. One head per world model, same architecture and budget.
+better than a wrong one (another state's history); ``pbbench.train.calibrate`` fits the two
+penalty scales on calibration states. One head per world model, same architecture and budget.
 
-Utility (Eq. 6): U = V / 1 m3 - 0.22 F / 100 kN - 0.18 R / 1 m3 - 0.055 travel / 1 m
+Utility (Eq. 6, ``pbdata.utility.utility``): U = V / 1 m3 - 0.22 F / 100 kN - 0.18 R / 1 m3 - 0.055 travel / 1 m
 - 0.04 speed / 1 m/s; regret = U(oracle best) - U(selected) over the candidates.
 
 Decision records carry ``candidate_action`` (C, 8) and ``candidate_outcome`` (C, 4); the
@@ -34,23 +35,15 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from pbbench.features import action_features
-from pbbench.models.base import Belief, Obs, WorldModel, obs_from_batch
-from pbbench.protocols.metrics import decision_scores
-from pbdata.utility import utility  # App. E utility, shared with the generators and protocols
+from pbbench.models import Belief, Obs, WorldModel, obs_from_batch
 
 AUX_SCALES = (1.5, 100.0, 0.5)
 """Scales of the auxiliary outcome targets [V m3, F kN, R m3] (joint-score scales)."""
-
-
-def decision_metrics(score: torch.Tensor, util: torch.Tensor) -> dict[str, float]:
-    """Regret, top-1 accuracy and pairwise ordering accuracy of scores (B, C) against utilities (B, C)."""
-    return decision_scores(score.detach().cpu().numpy(), util.detach().cpu().numpy())
 
 
 @dataclasses.dataclass(frozen=True)
@@ -195,85 +188,7 @@ class DecisionHead(nn.Module):
         return DecisionOutput(s_local + g * (d - risk), s_local, d, risk, g, aux)
 
 
-def decision_loss(head: DecisionHead, feats: DecisionFeatures, util: torch.Tensor, outcome: torch.Tensor,
-                  measured: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-    """{'total', 'utility', 'classification', 'aux', 'paired'} for utilities (B, C) and outcomes (B, C, 4)."""
-    cfg = head.config
-    out = head(feats)
-    best = util.argmax(1)
-    ce = F.cross_entropy(out.score / cfg.temperature, best, reduction="none")  # (B,)
-    target = torch.stack([outcome[..., 0], outcome[..., 1], outcome[..., 3]], -1) / out.aux.new_tensor(AUX_SCALES)
-    m = (measured[..., [0, 1, 3]] if measured is not None else torch.ones_like(target, dtype=torch.bool)).float()
-    aux = (F.smooth_l1_loss(out.aux, target, reduction="none") * m).sum() / m.sum().clamp_min(1)
-    paired = ce.new_zeros(())
-    if feats.wrong_history is not None:
-        wrong = head(feats, feats.wrong_history)
-        ce_wrong = F.cross_entropy(wrong.score / cfg.temperature, best, reduction="none")
-        paired = F.relu(cfg.paired_margin + ce - ce_wrong).mean()
-    terms = {"utility": F.mse_loss(out.score, util), "classification": ce.mean(), "aux": aux, "paired": paired}
-    terms["total"] = (terms["utility"] + cfg.classification_weight * terms["classification"]
-                      + cfg.aux_weight * aux + cfg.paired_weight * paired)
-    return terms
-
-
-def _rows(feats: DecisionFeatures, idx: torch.Tensor) -> DecisionFeatures:
-    return DecisionFeatures(*(None if t is None else t[idx] for t in feats))
-
-
-def train_decision_head(feats: DecisionFeatures, candidate_outcome: torch.Tensor,
-                        config: DecisionConfig | None = None,
-                        measured: torch.Tensor | None = None) -> tuple[DecisionHead, list[dict[str, float]]]:
-    """Train a head on frozen features of B states (candidate outcomes (B, C, 4) give the labels)."""
-    cfg = config or DecisionConfig()
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(cfg.seed)
-        head = DecisionHead(feats.local.shape[-1], feats.history.shape[-1], cfg).to(feats.local.device)
-    util = utility(candidate_outcome, feats.action)
-    opt = torch.optim.AdamW(head.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    rng = np.random.default_rng(cfg.seed)
-    history = []
-    B = feats.local.shape[0]
-    for _ in range(cfg.epochs):
-        rows = []
-        order = rng.permutation(B)
-        for i in range(0, B, cfg.batch_size):
-            idx = torch.as_tensor(order[i : i + cfg.batch_size], device=feats.local.device)
-            terms = decision_loss(head, _rows(feats, idx), util[idx], candidate_outcome[idx],
-                                  None if measured is None else measured[idx])
-            opt.zero_grad(set_to_none=True)
-            terms["total"].backward()
-            torch.nn.utils.clip_grad_norm_(head.parameters(), cfg.grad_clip)
-            opt.step()
-            rows.append({k: float(v.detach()) for k, v in terms.items()})
-        history.append({k: float(np.mean([r[k] for r in rows])) for k in rows[0]})
-    head.eval()
-    return head, history
-
-
-def calibrate(head: DecisionHead, feats: DecisionFeatures, candidate_outcome: torch.Tensor) -> DecisionHead:
-    """Fit the two risk scales on calibration states (best-candidate cross-entropy), all else frozen."""
-    util = utility(candidate_outcome, feats.action)
-    best = util.argmax(1)
-    opt = torch.optim.Adam([head.risk_scale], lr=0.05)
-    for p in head.parameters():
-        p.requires_grad_(p is head.risk_scale)
-    for _ in range(head.config.calibration_steps):
-        loss = F.cross_entropy(head(feats).score / head.config.temperature, best)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-    for p in head.parameters():
-        p.requires_grad_(True)
-    return head.eval()
-
-
 @torch.no_grad()
 def select(head: DecisionHead, feats: DecisionFeatures) -> torch.Tensor:
     """(B,) index of the highest-scoring candidate of each state."""
     return head(feats).score.argmax(1)
-
-
-@torch.no_grad()
-def evaluate_head(head: DecisionHead, feats: DecisionFeatures, candidate_outcome: torch.Tensor) -> dict[str, float]:
-    """Regret, top-1 and pairwise accuracy of the head's choices against simulated outcomes (B, C, 4)."""
-    return decision_metrics(head(feats).score, utility(candidate_outcome, feats.action))

@@ -1,6 +1,6 @@
 """Training throughput of the four world models (``pbbench perf train``).
 
-``measure_train_speed`` times the real update functions of ``pbbench.train`` on random
+``measure_train_speed`` times the real update functions of ``pbbench.train.stages`` on random
 batches with TransitionView's shapes: stage one (local prior, batch 64), stage two (frozen,
 cached prior; PileBelief's cached parameter-free reads; dense/sparse alternating) and stage
 three (rollout exposure), and converts the rates into the wall time of the paper's schedule
@@ -19,6 +19,9 @@ import torch
 
 from pbbench.models import HISTORY_MODELS, MODELS
 from pbbench.models.synthetic import random_batch
+from pbbench.train.config import TrainConfig, seeded_model
+from pbbench.train.data import TensorData
+from pbbench.train.stages import FrozenCache, adamw, local_step, residual_step, rollout_step
 
 PAPER_TRAIN_RECORDS = 1280
 """Training transitions of the information-ablation panel (App. B)."""
@@ -44,11 +47,9 @@ def _rate(step: Callable[[], None], samples: int, seconds: float, device: str) -
 
 def _history_rates(model, data, cfg, seconds: float, device: str) -> tuple[np.ndarray, np.ndarray]:
     """(wall, cpu) samples/s of stage-two and stage-three updates of a history model on ``data``."""
-    from pbbench.train import Cache, adamw, residual_step, rollout_step
-
     model.freeze_prior()
     model.train()
-    cache = Cache(model, data)
+    cache = FrozenCache(model, data)
     idx = torch.arange(len(data), device=device)
     batch = data.rows(idx)
     opt = adamw(model.residual_parameters(), cfg.residual_lr, cfg)
@@ -82,14 +83,6 @@ def measure_train_speed(models: Sequence[str] = tuple(MODELS), seconds: float = 
     ``<device>/paper_train_estimate_s`` and ``..._cpu_s`` (35 local epochs + 50 + 18 epochs
     per history model over ``train_records``) beside ``paper_train_limit_s`` (900 s).
     """
-    from pbbench.train import (
-        TensorData,
-        TrainConfig,
-        adamw,
-        local_step,
-        seeded_model,
-    )
-
     devices = list(devices) if devices is not None else ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     threads = torch.get_num_threads()
     if num_threads:
