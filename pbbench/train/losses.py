@@ -4,6 +4,10 @@ World models: ``L = L_dH + L_r + w_matched L_matched``. L_dH is the valid-pixel 
 change / ``height_loss_scale_m`` (0.08 m); L_r the smooth-L1 of normalised outcomes over
 measured channels; L_matched the same two terms on predictions and targets centred within
 each matched group (identical current crop and action) present in the batch.
+
+Decision head (``decision_loss``): utility MSE + best-candidate cross-entropy (softmax over the
+candidates at ``temperature``) + auxiliary [V, F, R] smooth-L1 + the hinge asking the correct
+history's cross-entropy to beat a wrong history's by ``paired_margin``.
 """
 
 from __future__ import annotations

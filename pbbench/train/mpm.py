@@ -17,6 +17,7 @@ from pbbench.train.config import TrainConfig, configure_torch
 from pbbench.train.data import TensorData
 from pbbench.train.stages import train_history, train_local
 from pbdata.dataset import TransitionView
+from pbdata.store import Store
 
 MPM_TRAIN = {
     "models": ("local", "pilebelief"), "local_epochs": 80, "residual_epochs": 80, "rollout_epochs": 0,
@@ -38,7 +39,7 @@ K = 3
 """History events per target."""
 
 
-def train_fold(store, train_records: np.ndarray, seed: int, device: str = "cpu", epoch_scale: float = 1.0,
+def train_fold(store: Store, train_records: np.ndarray, seed: int, device: str = "cpu", epoch_scale: float = 1.0,
                out_dir: str | Path | None = None) -> dict[str, WorldModel]:
     """{condition: model} of one fold: one local prior, then the recursive PileBelief trained
     twice around it from the same initialisation and batch order, once per window.

@@ -30,6 +30,7 @@ from pbbench.train.config import TrainConfig, configure_torch, derive_seed, seed
 from pbbench.train.data import TensorData, group_batches, record_batches
 from pbbench.train.losses import loss_terms
 from pbdata.dataset import TransitionView
+from pbdata.store import Store
 
 
 class FrozenCache:
@@ -269,7 +270,7 @@ def train_models(cfg: TrainConfig, train: TransitionView | TensorData,
     return {n: models[n] for n in cfg.models}
 
 
-def load_or_train(store, records: np.ndarray, cfg: TrainConfig, ckpt_root: str | Path, window: str = "all",
+def load_or_train(store: Store, records: np.ndarray, cfg: TrainConfig, ckpt_root: str | Path, window: str = "all",
                   k: int = 3) -> dict[str, WorldModel]:
     """``cfg.models`` trained on ``records`` of ``store`` (a TransitionView of ``window``, ``k``),
     loaded from ``ckpt_root/<key>/<model>/seed<seed>/model.pt`` when all are there.
