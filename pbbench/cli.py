@@ -122,7 +122,7 @@ def _perf(args: argparse.Namespace) -> int:
 
         result = measure(seconds=args.seconds)
     else:
-        from pbbench.models.perf import measure_train_speed
+        from pbbench.train import measure_train_speed
 
         result = measure_train_speed(seconds=args.seconds)
     if args.json:

@@ -11,7 +11,6 @@ training and evaluation and only missing work is done.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -22,6 +21,7 @@ import numpy as np
 from pbbench.errors import RunError
 from pbbench.leaderboard import REPO, RUNS, output_dir
 from pbbench.protocols import require_store
+from pbbench.train import key_of, load_or_train
 from pbdata import generate
 from pbdata.errors import PbdataError, StoreError
 from pbdata.generators.minislope import panels
@@ -33,11 +33,6 @@ NON_PANEL_STORES = ("mpm", "scans")
 """Store names besides the MiniSlope panels: the Newton/MPM collection and table5's scan store."""
 STORE_NAMES = tuple(panels.PANELS) + NON_PANEL_STORES
 """Names a store can be given under (`--store NAME=PATH`, ``<data_dir>/<NAME>.zarr``)."""
-
-
-def key_of(*parts: Any) -> str:
-    """Short content key of JSON-able parts."""
-    return hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 def _make_hint(name: str, scale: str, path: Path) -> str:
@@ -284,19 +279,9 @@ class RunContext:
     def trained(self, panel: str, split: str, seed: int, window: str = "all", k: int = 3,
                 models: Sequence[str] = ("local", "pilebelief", "convgru", "transformer"), **overrides) -> dict:
         """Models trained on ``panel``/``split`` with ``seed``; loaded from checkpoints when cached."""
-        from pbbench.train import TensorData, load_checkpoint, train_models
-        from pbdata.dataset import TransitionView
-
         cfg = self.train_config(seed, models=tuple(models), **overrides)
-        store = self.store(panel)
-        recs = self.records(panel, split)
-        key = key_of(store.content_hash, recs.tolist(), window, k, cfg.key_dict())
-        base = self.root / self.scale / "ckpt" / key
-        paths = {m: base / m / f"seed{seed}" / "model.pt" for m in models}
-        if all(p.exists() for p in paths.values()):
-            return {m: load_checkpoint(p, self.device)[0] for m, p in paths.items()}
-        view = TransitionView(store, recs, window=window, k=k)
-        return train_models(cfg, TensorData.from_view(view, self.device), out_dir=base)
+        return load_or_train(self.store(panel), self.records(panel, split), cfg, self.root / self.scale / "ckpt",
+                             window, k)
 
     def view(self, panel: str, split: str, window: str = "all", k: int = 3):
         from pbdata.dataset import TransitionView

@@ -2,7 +2,7 @@
 
 Seven-fold leave-one-material-group-out (``pbdata.splits.material_folds``): per fold and seed,
 Local, Fixed first three and Recent three are trained on the other groups
-(``protocols.mpm.train_fold``) and predict the held-out group's valid targets from the fifth
+(``pbbench.train.mpm.train_fold``) and predict the held-out group's valid targets from the fifth
 scoop. Per-target errors are cached per (fold, seed); every table aggregates them within
 scene-seed groups, then over the groups of a material, then over materials
 (``protocols.mpm.aggregate``), and reports mean and 95 % interval over seeds.
@@ -16,6 +16,7 @@ import pandas as pd
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext, key_of
 from pbbench.protocols import mpm
+from pbbench.train.mpm import CONDITIONS, MPM_MODEL, MPM_TRAIN, train_fold
 from pbdata.errors import StoreError
 
 METRICS = ("height_mm", "V_l", "F_kn")
@@ -54,13 +55,13 @@ def fold_errors(ctx: RunContext) -> dict[int, pd.DataFrame]:
             if len(held) == 0:  # a group without a fifth scoop is not eligible (paper: six of seven)
                 continue
 
-            key = [store.content_hash, fold.held_out, seed, ctx.scale, scale, mpm.MPM_TRAIN, mpm.MPM_MODEL]
+            key = [store.content_hash, fold.held_out, seed, ctx.scale, scale, MPM_TRAIN, MPM_MODEL]
 
             def compute(fold=fold, held=held, seed=seed, key=key):
-                models = mpm.train_fold(store, fold.train, seed, ctx.device, scale,
-                                        ctx.root / ctx.scale / "ckpt" / "mpm" / key_of(*key, ctx.device) / f"fold{fold.held_out}")
+                models = train_fold(store, fold.train, seed, ctx.device, scale,
+                                    ctx.root / ctx.scale / "ckpt" / "mpm" / key_of(*key, ctx.device) / f"fold{fold.held_out}")
                 parts = [mpm.target_errors(models[label], store, held, window, ctx.device, index=idx).assign(condition=label)
-                         for label, window in mpm.CONDITIONS.items()]
+                         for label, window in CONDITIONS.items()]
                 parts.append(mpm.target_errors(models["Recent three"], store, held, "recent", ctx.device,
                                                intervene=mpm.in_view, index=idx).assign(condition="In-view history"))
                 return pd.concat(parts, ignore_index=True).to_dict(orient="list")
@@ -93,7 +94,7 @@ def _meta(ctx: RunContext, title: str) -> dict:
     if store.complete is False:
         title += f" - PARTIAL collection ({store.units_done} of {store.planned_units} units), not a leaderboard"
     return {"datasets": {"mpm": store.content_hash}, "title": title,
-            "config": {"train": mpm.MPM_TRAIN, "model": mpm.MPM_MODEL, "scale": ctx.scale,
+            "config": {"train": MPM_TRAIN, "model": MPM_MODEL, "scale": ctx.scale,
                        "epoch_scale": ctx.train_config(0).epoch_scale},
             "mpm_collection": {"path": str(store.path), "generator": store.meta.get("generator"),
                                "scale": store.config.get("scale"), "made_on": store.meta.get("made_on", []),
@@ -102,7 +103,7 @@ def _meta(ctx: RunContext, title: str) -> dict:
 
 def table4(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     """Held-out material groups: H mm, V L, F kN for Local, Fixed first three, Recent three."""
-    return _rows(fold_errors(ctx), mpm.CONDITIONS, PAPER_TABLE4), _meta(ctx, "Newton/MPM held-out materials (paper Table 4)")
+    return _rows(fold_errors(ctx), CONDITIONS, PAPER_TABLE4), _meta(ctx, "Newton/MPM held-out materials (paper Table 4)")
 
 
 def table7(ctx: RunContext) -> tuple[list[lb.Row], dict]:
@@ -111,7 +112,7 @@ def table7(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     rows = []
     first = next(iter(errors.values()))
     for g in sorted(first["material_group"].unique()):
-        for c, label in enumerate(mpm.CONDITIONS):
+        for c, label in enumerate(CONDITIONS):
             for j, m in enumerate(METRICS):
                 vals = [mpm.aggregate(e[(e["condition"] == label) & (e["material_group"] == g)], m)
                         for e in errors.values()]
@@ -130,7 +131,7 @@ def table7(ctx: RunContext) -> tuple[list[lb.Row], dict]:
 
 def table8(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     """The second collection wave ("added") subset of the table4 targets."""
-    return (_rows(fold_errors(ctx), mpm.CONDITIONS, PAPER_TABLE8, lambda e: e["collection"] == "added"),
+    return (_rows(fold_errors(ctx), CONDITIONS, PAPER_TABLE8, lambda e: e["collection"] == "added"),
             _meta(ctx, "Newton/MPM newly collected target subset (paper Table 8)"))
 
 

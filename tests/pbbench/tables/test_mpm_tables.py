@@ -14,6 +14,7 @@ from conftest import HIDDEN, make_record
 from pbbench import runner
 from pbbench.data import to_torch
 from pbbench.protocols import mpm
+from pbbench.train.mpm import CONDITIONS, K, train_fold
 from pbdata.dataset import TransitionView
 from pbdata.errors import StoreError
 from pbdata.schema import Episode, Record
@@ -57,7 +58,7 @@ def test_mpm_tables_end_to_end(mpm_path, root, name):
     conditions = {"table9": ("Local", "In-view history", "Recent three")}.get(
         name, ("Local", "Fixed first three", "Recent three"))
     if name == "table7":
-        conditions = tuple(f"{g} {c}" for g in GROUPS for c in mpm.CONDITIONS) + ("Local - Recent three",)
+        conditions = tuple(f"{g} {c}" for g in GROUPS for c in CONDITIONS) + ("Local - Recent three",)
     for c in conditions:
         for m in ("height_mm", "V_l", "F_kn"):
             assert np.isfinite(float(rows[(c, m)]["ours"])), (c, m)
@@ -124,7 +125,7 @@ def test_a_partial_mpm_store_is_scored_under_runs_never_in_leaderboards(tmp_path
         s.append(eps, units_done=6)
     errors = pd.DataFrame([{"condition": c, "material_group": g, "source": "mpm-10m-a", "scenario": "sequential",
                             "scene_seed": 0, "collection": "initial", "height_mm": 1.0, "V_l": 2.0, "F_kn": 3.0}
-                           for c in mpm.CONDITIONS for g in GROUPS])
+                           for c in CONDITIONS for g in GROUPS])
     monkeypatch.setattr(mpm_tables, "fold_errors", lambda ctx: {0: errors})
     monkeypatch.setattr(lb, "LEADERBOARDS", tmp_path / "leaderboards")
     monkeypatch.setattr(lb, "RUNS", tmp_path / "runs")
@@ -140,7 +141,7 @@ def fold_models(mpm_path, tmp_path_factory):
     idx = store.index()
     train = idx.index[idx["material_group"] != 1400].to_numpy()
     out = tmp_path_factory.mktemp("ckpt")
-    return store, mpm.train_fold(store, train, seed=0, epoch_scale=0.02, out_dir=out), out
+    return store, train_fold(store, train, seed=0, epoch_scale=0.02, out_dir=out), out
 
 
 def test_reloaded_fold_checkpoints_reproduce_predictions(fold_models):
@@ -149,7 +150,7 @@ def test_reloaded_fold_checkpoints_reproduce_predictions(fold_models):
     store, models, out = fold_models
     idx = store.index()
     held = idx.index[(idx["material_group"] == 1400) & mpm.target_mask(idx)].to_numpy()
-    for label, window in mpm.CONDITIONS.items():
+    for label, window in CONDITIONS.items():
         again, _ = load_checkpoint(out / label.replace(" ", "_") / "seed0" / "model.pt")
         a = mpm.target_errors(models[label], store, held, window)
         b = mpm.target_errors(again, store, held, window)
@@ -157,7 +158,7 @@ def test_reloaded_fold_checkpoints_reproduce_predictions(fold_models):
 
 
 def _predict(model, store, records, window):
-    b = to_torch(TransitionView(store, records, window=window, k=mpm.K).batch(np.arange(len(records))))
+    b = to_torch(TransitionView(store, records, window=window, k=K).batch(np.arange(len(records))))
     with torch.no_grad():
         return model.predict_batch(b)
 
