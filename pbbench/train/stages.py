@@ -23,8 +23,18 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pbbench.models import HISTORY_MODELS, Belief, Event, LocalPrior, Obs, WorldModel, events_from_batch, obs_from_batch
-from pbbench.models.local import LocalModel, LocalOutput
+from pbbench.models import (
+    HISTORY_MODELS,
+    Belief,
+    Event,
+    LocalModel,
+    LocalOutput,
+    LocalPrior,
+    Obs,
+    WorldModel,
+    events_from_batch,
+    obs_from_batch,
+)
 from pbbench.train.checkpoint import key_of, load_checkpoint, save_checkpoint
 from pbbench.train.config import TrainConfig, configure_torch, derive_seed, seeded_model
 from pbbench.train.data import TensorData, group_batches, record_batches

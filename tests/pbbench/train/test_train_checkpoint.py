@@ -8,8 +8,7 @@ import torch
 from train_helpers import HISTORY, SMOKE, single_thread, structured_data
 
 from pbbench.leaderboard import RUNS
-from pbbench.models import build_model
-from pbbench.models.local import LocalModel
+from pbbench.models import LocalModel, build_model
 from pbbench.train import CHECKPOINT_FORMAT, TensorData, TrainConfig, load_checkpoint, save_checkpoint, train_local
 
 
