@@ -13,9 +13,9 @@ from pbbench import runner, tables
 from pbbench.context import check_device
 from pbbench.errors import PbbenchError, RunError
 from pbdata.errors import PbdataError
+from pbdata.scale import Scale
 
 PERF_TARGETS = ("minislope", "train", "mpm", "scans")
-SCALES = ("smoke", "paper", "large")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -24,7 +24,7 @@ def _parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="reproduce a paper table or figure (table1..table9, fig-*, all)")
     run.add_argument("name", nargs="?", help="table or figure name; `pbbench run --list` prints them")
     run.add_argument("--list", action="store_true", help="print the table and figure names with what each reproduces")
-    run.add_argument("--scale", choices=SCALES, default="smoke", help="smoke (minutes on a CPU) | paper | large")
+    run.add_argument("--scale", choices=Scale.choices(), default=Scale.SMOKE.value, help="smoke (minutes on a CPU) | paper | large")
     run.add_argument("--seeds", type=_positive, default=None, help="training seeds (default: 5 at paper scale, 1 at smoke)")
     run.add_argument("--device", default="cpu", help="torch device: cpu, or cuda / cuda:N on a machine with a GPU")
     run.add_argument("--jobs", type=_positive, default=1,
@@ -44,7 +44,7 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("target", choices=PERF_TARGETS, help="what to measure")
     perf.add_argument("--seconds", type=float, default=3.0, help="time budget per measurement [s]")
     perf.add_argument("--json", action="store_true", help="print the measurements as JSON")
-    perf.add_argument("--mpm-scale", choices=SCALES, default=None,
+    perf.add_argument("--mpm-scale", choices=Scale.choices(), default=None,
                       help="mpm only: the scene preset whose first segment is timed (default smoke; paper needs a GPU)")
     perf.add_argument("--scoops", type=_positive, default=None,
                       help="mpm only: scoops timed per scene after settling (default 1)")
@@ -116,7 +116,7 @@ def _perf(args: argparse.Namespace) -> int:
     elif args.target == "mpm":
         from pbdata.generators.mpm import measure
 
-        result = measure(args.mpm_scale or "smoke", scoops=args.scoops or 1, scenes=args.scenes or 1)
+        result = measure(args.mpm_scale or Scale.SMOKE, scoops=args.scoops or 1, scenes=args.scenes or 1)
     elif args.target == "scans":
         from pbdata.loaders.scans.perf import measure
 

@@ -21,14 +21,15 @@ import numpy as np
 from pbbench.errors import RunError
 from pbbench.leaderboard import REPO, RUNS, output_dir
 from pbbench.protocols import require_store
+from pbbench.scales import run_scale
 from pbbench.train import key_of, load_or_train
 from pbdata import generate
 from pbdata.errors import PbdataError, StoreError
 from pbdata.generators.minislope import panels
 from pbdata.loaders.scans import importer, render
+from pbdata.scale import Scale
 from pbdata.store import Store
 
-SMOKE_EPOCH_SCALE = 0.06  # smoke runs: every training stage keeps >= 1 epoch
 NON_PANEL_STORES = ("mpm", "scans")
 """Store names besides the MiniSlope panels: the Newton/MPM collection and table5's scan store."""
 STORE_NAMES = tuple(panels.PANELS) + NON_PANEL_STORES
@@ -60,8 +61,8 @@ def _first_difference(a: Any, b: Any, prefix: str = "") -> str | None:
 class RunContext:
     """Shared state of one benchmark invocation."""
 
-    scale: str = "smoke"
-    """smoke | paper | large (data sizes and training budgets)."""
+    scale: Scale = Scale.SMOKE
+    """smoke | paper | large: data sizes (pbdata) and seeds, budgets, output folders (``RUN_SCALES``)."""
     seeds: Sequence[int] = (0,)
     """Training seeds; every table reports mean and 95 % interval over them."""
     device: str = "cpu"
@@ -81,6 +82,8 @@ class RunContext:
     """The user's stores one by one, name -> path (`--store NAME=PATH`, `--mpm-store`); before ``data_dir``."""
 
     def __post_init__(self) -> None:
+        self.scale = Scale.parse(self.scale)
+        self.settings = run_scale(self.scale)
         self.root = Path(self.root)
         self.device = device_key(self.device)  # one name per device in every cache key
         self.data_dir = Path(self.data_dir) if self.data_dir is not None else None
@@ -183,11 +186,11 @@ class RunContext:
     @property
     def decision_epochs(self) -> int | None:
         """Decision-head epochs: the head's default budget, 3 at smoke scale."""
-        return 3 if self.scale == "smoke" else None
+        return self.settings.decision_epochs
 
     def mpm_default_path(self) -> Path:
         """data/mpm.zarr at paper scale (the GPU collection, docs/mpm.md), else runs/data/<scale>/mpm-seed0.zarr."""
-        return REPO / "data" / "mpm.zarr" if self.scale == "paper" else self.root / "data" / self.scale / "mpm-seed0.zarr"
+        return REPO / "data" / "mpm.zarr" if self.settings.mpm_in_repo else self.root / "data" / self.scale / "mpm-seed0.zarr"
 
     def mpm_store(self) -> Store:
         """The MPM store; never generated here (paper scale needs a GPU): a missing one is an error.
@@ -210,12 +213,9 @@ class RunContext:
             self._stores["mpm"] = store
         return self._stores["mpm"]
 
-    REAL_SEGMENTS = {"smoke": 6, "paper": 60, "large": 600}
-    """Segments of the simulated-scanner set per scale (paper: 60 segments, split 32 / 8 / 20 as in App. D)."""
-
     def real_store(self) -> Store:
         """table5's store: the user's scan store if given (`pbdata import-scans`; `--store scans=PATH` or
-        ``<data_dir>/scans.zarr``), else the simulated-scanner set: the first ``REAL_SEGMENTS`` sequential
+        ``<data_dir>/scans.zarr``), else the simulated-scanner set: the first ``settings.scan_segments`` sequential
         MiniSlope episodes rendered by `pbdata render-scans` (seed ``data_seed``) and imported, under
         ``runs/data/<scale>/`` (built once, then reused)."""
         if "scans" not in self._stores:
@@ -233,7 +233,7 @@ class RunContext:
                 if not complete:
                     seq = self.store("sequential")
                     if not (base / render.MANIFEST).is_file():
-                        render.render_store(seq.path, base, seed=self.data_seed, max_segments=self.REAL_SEGMENTS[self.scale],
+                        render.render_store(seq.path, base, seed=self.data_seed, max_segments=self.settings.scan_segments,
                                             overwrite=base.exists(), progress=self.progress)
                     store = importer.import_scans(base, path, mode="resume" if path.exists() else "create",
                                                   progress=self.progress)
@@ -247,7 +247,7 @@ class RunContext:
         store = self.real_store()
         if self._sources["scans"] == "user":
             return f"the scan store {Path(store.path).name} (`pbdata import-scans`, hash {store.content_hash[:16]})"
-        return (f"SIMULATED scans, not field data: {self.REAL_SEGMENTS[self.scale]} MiniSlope sequential episodes "
+        return (f"SIMULATED scans, not field data: {self.settings.scan_segments} MiniSlope sequential episodes "
                 f"rendered by `pbdata render-scans` (range noise, dropout, occlusion, registration error) and "
                 f"imported (hash {store.content_hash[:16]})")
 
@@ -273,7 +273,7 @@ class RunContext:
     def train_config(self, seed: int, **overrides):
         from pbbench.train import TrainConfig
 
-        scale = self.epoch_scale if self.epoch_scale is not None else (1.0 if self.scale != "smoke" else SMOKE_EPOCH_SCALE)
+        scale = self.epoch_scale if self.epoch_scale is not None else self.settings.epoch_scale
         return TrainConfig(seed=seed, device=self.device, epoch_scale=scale, **overrides)
 
     def trained(self, panel: str, split: str, seed: int, window: str = "all", k: int = 3,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pbdata import config as pbdata_config
+
 
 class PbbenchError(Exception):
     """Base of every error pbbench raises on bad input (flags, stores, configs, predictions)."""
@@ -11,8 +13,9 @@ class RunError(PbbenchError):
     """A run's flags cannot be honoured here (a device this machine lacks, a store a table cannot use)."""
 
 
-class ConfigError(PbbenchError, ValueError):
-    """A config field out of range or an unknown config key."""
+class ConfigError(PbbenchError, pbdata_config.ConfigError):
+    """A config field out of range, an unknown config key or model name (the family of pbdata's
+    config errors, which the configs built on ``pbdata.config.Config`` raise)."""
 
 
 class DataError(PbbenchError, ValueError):

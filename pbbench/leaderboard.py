@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from pbbench.errors import RunError
+from pbbench.scales import run_scale
 from pbbench.stats import t_interval
 from pbdata import environment
 
@@ -82,7 +83,7 @@ def device_name(device: str) -> str:
 
 def output_dir(scale: str) -> Path:
     """leaderboards/ for paper-scale results, runs/<scale>/ otherwise."""
-    return LEADERBOARDS if scale == "paper" else RUNS / scale
+    return LEADERBOARDS if run_scale(scale).leaderboards else RUNS / scale
 
 
 INTERVAL_NOTE = ("95% CI: two-sided Student-t interval of the mean over the row's n independent units ({methods}). "
@@ -93,7 +94,7 @@ INTERVAL_NOTE = ("95% CI: two-sided Student-t interval of the mean over the row'
 def write(name: str, rows: Sequence[Row], provenance: dict, scale: str, out_dir: Path | None = None) -> Path:
     """Write ``<name>.md`` and ``<name>.csv``; return the markdown path."""
     out = Path(out_dir) if out_dir is not None else output_dir(scale)
-    if scale != "paper" and out.resolve() == LEADERBOARDS.resolve():
+    if not run_scale(scale).leaderboards and out.resolve() == LEADERBOARDS.resolve():
         raise RunError(f"{name}: a {scale}-scale run may not write to leaderboards/; it writes under runs/")
     out.mkdir(parents=True, exist_ok=True)
     table = [r.summary() for r in rows]

@@ -16,7 +16,8 @@ from pathlib import Path
 from pbbench import claims, figures
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
-from pbbench.tables import FIGURES, MINISLOPE_NAMES, PAPER_SEEDS, SIGNAL_PANELS, TABLES
+from pbbench.scales import run_scale
+from pbbench.tables import FIGURES, MINISLOPE_NAMES, SIGNAL_PANELS, TABLES
 from pbdata.generators.minislope import signal as sig
 
 
@@ -102,7 +103,7 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
     """
     # `all` is the MiniSlope set; the MPM tables need the GPU collection and table5 scan data: they run by name
     names: Sequence[str] = ("signal",) + MINISLOPE_NAMES + FIGURES + ("claims",) if name == "all" else (name,)
-    n_seeds = seeds if seeds is not None else (PAPER_SEEDS if scale == "paper" else 1)
+    n_seeds = seeds if seeds is not None else run_scale(scale).seeds
     kw = {"root": root} if root is not None else {}
     ctx = RunContext(scale=scale, seeds=tuple(range(n_seeds)), device=device, progress=progress, data_dir=data_dir,
                      store_paths=dict(stores or {}), data_seed=data_seed, **kw)

@@ -25,7 +25,7 @@ import typing
 from collections.abc import Callable, Mapping
 from functools import cache
 from types import UnionType
-from typing import Any, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 from pbdata.errors import PbdataError
 
@@ -38,6 +38,9 @@ class ConfigError(PbdataError, ValueError):
 
 class Config:
     """Mixin of the config dataclasses: ``to_dict`` / ``from_dict`` (module docstring)."""
+
+    config_error: ClassVar[type[Exception]] = ConfigError
+    """What ``from_dict`` raises for a bad dict (a package's own subclass of ConfigError)."""
 
     def to_dict(self) -> dict[str, Any]:
         """Nested JSON-able dict (tuples become lists, enums their values)."""
@@ -66,11 +69,12 @@ def from_dict(cls: type[T], d: Mapping[str, Any], where: str | None = None) -> T
     """Build dataclass ``cls`` from ``d`` (the inverse of ``to_dict``), converting by the declared field types."""
     where = where or cls.__name__
     if not isinstance(d, Mapping):
-        raise ConfigError(f"{where} must be a mapping, got {type(d).__name__}")
+        raise getattr(cls, "config_error", ConfigError)(f"{where} must be a mapping, got {type(d).__name__}")
     names = [f.name for f in dataclasses.fields(cls) if f.init]
     unknown = sorted(set(d) - set(names))
     if unknown:
-        raise ConfigError(f"{where}: unknown keys {unknown}; {cls.__name__} takes {', '.join(names)}")
+        raise getattr(cls, "config_error", ConfigError)(
+            f"{where}: unknown keys {unknown}; {cls.__name__} takes {', '.join(names)}")
     hints = _hints(cls)
     return cls(**{k: _convert(hints[k], v, f"{where}.{k}") for k, v in d.items()})
 

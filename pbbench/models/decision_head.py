@@ -33,12 +33,14 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pbbench.config import Config
+from pbbench.errors import ConfigError
 from pbbench.features import action_features
 from pbbench.models import Belief, Obs, WorldModel, obs_from_batch
 
@@ -47,7 +49,7 @@ AUX_SCALES = (1.5, 100.0, 0.5)
 
 
 @dataclasses.dataclass(frozen=True)
-class DecisionConfig:
+class DecisionConfig(Config):
     """Decision head and its training budget (identical for every world model)."""
 
     width: int = 32
@@ -82,17 +84,10 @@ class DecisionConfig:
     def __post_init__(self) -> None:
         for name in ("width", "hidden", "epochs", "batch_size"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         for name in ("lr", "grad_clip", "temperature"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> DecisionConfig:
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"DecisionConfig: unknown keys {sorted(unknown)}")
-        return cls(**d)
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
 
 
 class DecisionFeatures(NamedTuple):

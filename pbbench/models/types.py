@@ -21,8 +21,10 @@ from typing import Any, NamedTuple
 
 import torch
 
-from pbbench.errors import ConfigError, DataError
+from pbbench.config import Config
+from pbbench.errors import DataError
 from pbbench.models import world_grid
+from pbdata.config import from_dict
 
 # --------------------------------------------------------------------------- inputs
 
@@ -192,20 +194,10 @@ def render_obs(belief: Belief, transform: torch.Tensor) -> Obs:
 
 
 @dataclasses.dataclass(frozen=True)
-class ModelConfig:
-    """Base of the model configs: dict round trip, unknown keys are errors."""
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+class ModelConfig(Config):
+    """Base of the model configs: dict round trip (``pbdata.config.Config``), unknown keys are errors."""
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any] | None) -> ModelConfig:
-        d = dict(d or {})
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = set(d) - set(fields)
-        if unknown:
-            raise ConfigError(f"{cls.__name__}: unknown keys {sorted(unknown)}")
-        for name, f in fields.items():  # nested configs arrive as dicts
-            if isinstance(d.get(name), Mapping) and f.default_factory is not dataclasses.MISSING:
-                d[name] = type(f.default_factory()).from_dict(d[name])
-        return cls(**d)
+        """``Config.from_dict``; None is the default config."""
+        return from_dict(cls, d or {})

@@ -27,8 +27,6 @@ FIGURES = ("fig-ambiguity", "fig-terrain")
 """Data figures drawn from one store each (no training)."""
 NAMES = tuple(TABLES) + FIGURES + ("signal", "claims", "all")
 SIGNAL_PANELS = ("ablation", "tiles", "decision", "revisit")
-PAPER_SEEDS = 5
-"""Training seeds of a paper-scale run: the t interval over n seeds needs n - 1 >= 4 to be usable."""
 
 DESCRIPTIONS = {
     "table1": "matched-history model comparison: J1, J1:5, regret of the four models (Table 1; tiles, rollout, decision)",

@@ -17,13 +17,15 @@ from typing import Any
 import torch
 
 import pbbench
+from pbbench.config import Config
+from pbbench.errors import ConfigError
 from pbbench.models import MODELS, LocalPrior, WorldModel, build_model
 
 OUTCOME_NORMS = ("train", "joint", "fixed")
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(Config):
     """One training run of the world models; saved inside every checkpoint."""
 
     seed: int = 0
@@ -80,37 +82,31 @@ class TrainConfig:
     def __post_init__(self) -> None:
         unknown = [m for m in self.models if m not in MODELS]
         if unknown:
-            raise ValueError(f"models must be among {sorted(MODELS)}, got {unknown}")
+            raise ConfigError(f"models must be among {sorted(MODELS)}, got {unknown}")
         bad = set(self.model_configs) - set(MODELS)
         if bad:
-            raise ValueError(f"model_configs keys must be model names, got {sorted(bad)}")
+            raise ConfigError(f"model_configs keys must be model names, got {sorted(bad)}")
         if self.outcome_norm not in OUTCOME_NORMS:
-            raise ValueError(f"outcome_norm must be one of {OUTCOME_NORMS}, got {self.outcome_norm!r}")
+            raise ConfigError(f"outcome_norm must be one of {OUTCOME_NORMS}, got {self.outcome_norm!r}")
         for name in ("local_epochs", "residual_epochs", "rollout_epochs", "num_threads", "log_every"):
             if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
         for name in ("batch_size", "groups_per_update"):
             if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if len(self.outcome_scales) != 4 or not all(c > 0 for c in self.outcome_scales):
-            raise ValueError(f"outcome_scales must be 4 positive scales, got {self.outcome_scales}")
+            raise ConfigError(f"outcome_scales must be 4 positive scales, got {self.outcome_scales}")
         for name in ("local_lr", "residual_lr", "rollout_lr", "grad_clip", "epoch_scale", "smooth_l1_beta",
                      "height_loss_scale_m"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+                raise ConfigError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.weight_decay < 0 or self.matched_weight < 0:
-            raise ValueError(f"weight_decay and matched_weight must be >= 0, got {self.weight_decay}, {self.matched_weight}")
+            raise ConfigError(f"weight_decay and matched_weight must be >= 0, got {self.weight_decay}, {self.matched_weight}")
 
     def epochs(self, stage: str) -> int:
         """Epochs of stage "local" | "residual" | "rollout" after ``epoch_scale``."""
         n = getattr(self, f"{stage}_epochs")
         return 0 if n == 0 else max(1, int(round(n * self.epoch_scale)))
-
-    def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["models"] = list(self.models)
-        d["model_configs"] = {k: dict(v) for k, v in self.model_configs.items()}
-        return d
 
     def key_dict(self) -> dict[str, Any]:
         """``to_dict`` for cache keys: fields added after results were first cached are left
@@ -121,18 +117,6 @@ class TrainConfig:
             if d[name] == _DEFAULTS[name]:
                 del d[name]
         return d
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
-        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
-        if unknown:
-            raise ValueError(f"TrainConfig: unknown keys {sorted(unknown)}")
-        d = dict(d)
-        if "models" in d:
-            d["models"] = tuple(d["models"])
-        if "outcome_scales" in d:
-            d["outcome_scales"] = tuple(d["outcome_scales"])
-        return cls(**d)
 
 
 KEY_OPTIONAL_FIELDS = ("outcome_scales", "height_loss_scale_m")  # added with the MPM protocol

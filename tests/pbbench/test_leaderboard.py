@@ -5,6 +5,7 @@ import csv
 import pytest
 
 from pbbench import leaderboard as lb
+from pbbench.errors import RunError
 
 
 def _prov():
@@ -32,7 +33,7 @@ def test_write_table_with_paper_ratio(tmp_path):
 def test_smoke_run_cannot_write_to_leaderboards():
     """A smoke-scale result goes to runs/, and forcing leaderboards/ is refused."""
     assert lb.output_dir("smoke") != lb.LEADERBOARDS
-    with pytest.raises(ValueError, match="may not write to leaderboards"):
+    with pytest.raises(RunError, match="may not write to leaderboards"):
         lb.write("table1", [lb.Row("Local", "J1", [0.5])], _prov(), scale="smoke", out_dir=lb.LEADERBOARDS)
 
 
