@@ -12,7 +12,11 @@ import pbbench
 from pbbench import runner, tables
 from pbbench.context import check_device
 from pbbench.errors import PbbenchError, RunError
+from pbbench.train import measure_train_speed
 from pbdata.errors import PbdataError
+from pbdata.generators import mpm
+from pbdata.generators.minislope import perf as minislope_perf
+from pbdata.loaders.scans import perf as scans_perf
 from pbdata.scale import Scale
 
 PERF_TARGETS = ("minislope", "train", "mpm", "scans")
@@ -110,20 +114,12 @@ def _perf(args: argparse.Namespace) -> int:
     if args.device is not None:
         check_device(args.device)
     if args.target == "minislope":
-        from pbdata.generators.minislope.perf import measure
-
-        result = measure(seconds=args.seconds, device=args.device)
+        result = minislope_perf.measure(seconds=args.seconds, device=args.device)
     elif args.target == "mpm":
-        from pbdata.generators.mpm import measure
-
-        result = measure(args.mpm_scale or Scale.SMOKE, scoops=args.scoops or 1, scenes=args.scenes or 1)
+        result = mpm.measure(args.mpm_scale or Scale.SMOKE, scoops=args.scoops or 1, scenes=args.scenes or 1)
     elif args.target == "scans":
-        from pbdata.loaders.scans.perf import measure
-
-        result = measure(seconds=args.seconds)
+        result = scans_perf.measure(seconds=args.seconds)
     else:
-        from pbbench.train import measure_train_speed
-
         result = measure_train_speed(seconds=args.seconds)
     if args.json:
         print(json.dumps(result, indent=2))

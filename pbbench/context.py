@@ -22,8 +22,9 @@ from pbbench.errors import RunError
 from pbbench.leaderboard import REPO, RUNS, output_dir
 from pbbench.protocols import require_store
 from pbbench.scales import run_scale
-from pbbench.train import key_of, load_or_train
+from pbbench.train import TrainConfig, key_of, load_or_train
 from pbdata import generate
+from pbdata.dataset import TransitionView
 from pbdata.errors import PbdataError, StoreError
 from pbdata.generators.minislope import panels
 from pbdata.loaders.scans import importer, render
@@ -271,8 +272,6 @@ class RunContext:
 
     # ------------------------------------------------------------ training
     def train_config(self, seed: int, **overrides):
-        from pbbench.train import TrainConfig
-
         scale = self.epoch_scale if self.epoch_scale is not None else self.settings.epoch_scale
         return TrainConfig(seed=seed, device=self.device, epoch_scale=scale, **overrides)
 
@@ -284,8 +283,6 @@ class RunContext:
                              window, k)
 
     def view(self, panel: str, split: str, window: str = "all", k: int = 3):
-        from pbdata.dataset import TransitionView
-
         return TransitionView(self.store(panel), self.records(panel, split), window=window, k=k)
 
     # -------------------------------------------------------------- caching

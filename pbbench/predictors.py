@@ -14,14 +14,13 @@ import torch
 
 from pbbench.data import to_torch
 from pbbench.errors import MissingFileError
+from pbbench.train import load_checkpoint
 
 
 class CheckpointPredictor:
     """``batch (TransitionView keys, numpy) -> (delta_m (B, 33, 25) [m], outcome (B, 4))``."""
 
     def __init__(self, path: str | Path, device: str = "cpu"):
-        from pbbench.train import load_checkpoint
-
         self.model, payload = load_checkpoint(path, device)
         self.name, self.device = payload["model"], device
 

@@ -9,13 +9,21 @@ import argparse
 import json
 import sys
 
+from pbdata import generate
 from pbdata.config import add_flags, flag_values
 from pbdata.errors import PbdataError
+from pbdata.generators.minislope import panels
+from pbdata.generators.minislope.panels import PANELS
+from pbdata.generators.minislope.signal import format_report, gates, signal_report
+from pbdata.generators.mpm import plan as mpm_plan
+from pbdata.loaders import scans
 from pbdata.loaders.scans.grid import GridConfig
 from pbdata.loaders.scans.icp import IcpConfig
 from pbdata.loaders.scans.importer import ImportConfig
-from pbdata.loaders.scans.render import ScannerConfig
+from pbdata.loaders.scans.render import ScannerConfig, render_worlds
 from pbdata.scale import Scale
+from pbdata.store import Store
+from pbdata.views import ViewError, record_episode
 
 EXIT_PARTIAL = 3  # `pbdata validate`: valid records, but fewer units than planned (1 is damage, 2 usage)
 
@@ -55,7 +63,6 @@ def _parser() -> argparse.ArgumentParser:
     gen = sub.add_parser("generate", help="generate transition data into a new store")
     gsub = gen.add_subparsers(dest="generator", required=True, metavar="GENERATOR")
     ms = gsub.add_parser("minislope", help="MiniSlope 2.5D excavation simulator panels (paper Sec. 5.1)")
-    from pbdata.generators.minislope.panels import PANELS
 
     ms.add_argument("--panel", required=True, choices=sorted(PANELS), help="which controlled panel to generate")
     _common_generate_flags(ms)
@@ -200,8 +207,6 @@ def _print_summary(s: dict) -> None:
             print(f"  {k:<24} {n}")
     print(f"hidden fields   {', '.join(s['hidden_fields']) or '-'}")
     if "signal" in s:
-        from pbdata.generators.minislope.signal import format_report
-
         print("signal (within matched groups; 0 = a current-only model's best):")
         print(format_report(s["signal"]))
 
@@ -215,14 +220,10 @@ def _records_line(s: dict) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from pbdata.store import Store
-
     if args.command == "info":
         store = Store.open(args.store)
         summary = _summary(store)
         if args.signal:
-            from pbdata.generators.minislope.signal import gates, signal_report
-
             summary["signal"] = signal_report(store)
             summary["signal"]["gates"] = gates(summary["signal"])
         print(json.dumps(summary, indent=2)) if args.json else _print_summary(summary)
@@ -241,24 +242,16 @@ def _run(args: argparse.Namespace) -> int:
         print(f"{args.store}: ok{unknown}")
         return 0
     if args.command == "view":
-        from pbdata.views import record_episode
-
         predictor = _predictor(args.model) if args.model else None
         out = record_episode(args.store, args.episode, args.out, spawn=args.spawn, predictor=predictor,
                              window=args.window, k=args.k)
         print(f"{out}: episode {args.episode}; open it with `rerun {out}`" if out else f"episode {args.episode}: sent to the viewer")
         return 0
     if args.command == "generate":
-        from pbdata import generate
-
         mode = "resume" if args.resume else "overwrite" if args.overwrite else "create"
         if args.generator == "minislope":
-            from pbdata.generators.minislope.panels import plan
-
-            p = plan(args.panel, scale=args.scale, seed=args.seed)
+            p = panels.plan(args.panel, scale=args.scale, seed=args.seed)
         else:
-            from pbdata.generators.mpm import plan as mpm_plan
-
             p = mpm_plan(args.scale, seed=args.seed, scenes=args.scenes,
                          progress=not args.no_progress and args.workers == 1)
         if args.batch_units:
@@ -277,8 +270,6 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _run_scans(args: argparse.Namespace) -> int:
-    from pbdata.loaders import scans
-
     if args.command == "render-scans":
         try:
             cfg = ScannerConfig(**flag_values(ScannerConfig, args))
@@ -288,8 +279,6 @@ def _run_scans(args: argparse.Namespace) -> int:
         if (args.store is None) == (args.minislope_worlds is None):
             raise scans.ScanError("render-scans: give a STORE or --minislope-worlds N (one of them)")
         if args.store is None:
-            from pbdata.loaders.scans.render import render_worlds
-
             manifest = render_worlds(args.out, segments=args.minislope_worlds, scoops=args.scoops, seed=args.seed,
                                      cfg=cfg, formats=formats, overwrite=args.overwrite, progress=not args.no_progress)
         else:
@@ -320,7 +309,6 @@ def _predictor(path: str):
     """The ``pilebelief.predictors`` entry point named "checkpoint" (pbbench), applied to ``path``."""
     from importlib.metadata import entry_points
 
-    from pbdata.views import ViewError
 
     found = entry_points(group="pilebelief.predictors", name="checkpoint")
     if not found:

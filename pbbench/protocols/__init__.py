@@ -1,6 +1,7 @@
 """Evaluation protocols of the paper's tables; each a module (SPEC §7)."""
-
 from __future__ import annotations
+
+from pbdata.errors import StoreError
 
 
 def require_store(store, generator: str, needed_by: str, whole: bool = True) -> None:
@@ -11,7 +12,6 @@ def require_store(store, generator: str, needed_by: str, whole: bool = True) -> 
     completeness check (its plan is unknown); a partial one never does, since its targets are a
     prefix of the plan's and its scores would not be the protocol's.
     """
-    from pbdata.errors import StoreError
 
     made_by = store.meta.get("generator", "")
     fits = made_by.startswith(generator) if generator.endswith("/") else made_by == generator

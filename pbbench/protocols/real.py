@@ -26,6 +26,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from pbbench.data import to_torch
 from pbbench.errors import DataError
 from pbbench.protocols.metrics import joint_error_real, target_height_mae_m
 from pbdata.dataset import TransitionView
@@ -147,7 +148,6 @@ def per_segment(errors: pd.DataFrame, metric: str) -> pd.Series:
 def target_errors(model, view: TransitionView, device: str = "cpu", intervene=None) -> pd.DataFrame:
     """Per-target errors: record, episode_id, height_m (valid-cell MAE of dH), volume_m3 (|V error|, NaN
     where V was not logged)."""
-    from pbbench.data import to_torch
 
     model.eval()
     rows = []

@@ -8,7 +8,11 @@ import numpy as np
 
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
-from pbbench.protocols import decision, onestep, rollout
+from pbbench.data import to_torch
+from pbbench.models.ablation import ARM_LABELS, ARMS
+from pbbench.protocols import ablation, decision, onestep, persistence, rollout
+from pbbench.protocols import interventions as iv
+from pbdata.dataset import TransitionView
 
 MODEL_LABELS = {"local": "Local", "convgru": "ConvGRU", "transformer": "History Transformer",
                 "pilebelief": "PileBelief"}
@@ -79,7 +83,6 @@ def table2(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     """Fixed-network memory interventions on PileBelief trained on the tiles panel, each arm with
     the within-group R^2 of V, F, dH and J_within beside its MAEs and J; also the mean number of
     historical tiles the sparse and dense reads touch."""
-    from pbbench.protocols import interventions as iv
 
     arms = {
         "Local / empty": ("sparse", iv.empty), "Response": ("sparse", iv.response_only),
@@ -127,8 +130,6 @@ def table3(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     """Revisit height MAE at gaps 1 and 20: the recursive PileBelief (one raw event plus a masked
     spatial ConvGRU state) trained on revisit episodes with gaps 1..20; zero vs correct memory on
     the same validation targets with fixed weights (paper Table 3, App. C.4)."""
-    from pbbench.protocols import interventions as iv
-    from pbdata.dataset import TransitionView
 
     store = ctx.store("revisit")
     idx = store.index()
@@ -168,8 +169,6 @@ TABLE6_METRICS = ("J", "height_mm", "V_m3", "F_kn")
 def table6(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     """Cumulative information ablation on the ablation panel: six arms of one super-network,
     disabled inputs zeroed, same initialisation, batch order and 35-epoch budget (App. priors)."""
-    from pbbench.models.ablation import ARM_LABELS, ARMS
-    from pbbench.protocols import ablation
 
     store = ctx.store("ablation")
     train, val = ctx.view("ablation", "train", window="recent"), ctx.view("ablation", "val", window="recent")
@@ -203,7 +202,6 @@ def fig_rollout(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     PileBelief under shifted spatial evidence and wrong response history (each imagined event
     edited before it is written), and the height-only feedback control (imagined outcomes not
     written; five-step height MAE, Local vs PileBelief)."""
-    from pbbench.protocols import interventions as iv
 
     store = ctx.store("rollout")
     arms = {label: (name, corrupt) for label, name, corrupt in (
@@ -246,7 +244,6 @@ def fig_decision(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     """Offline decision regret, Top-1 and pairwise accuracy of one head per table1 model, and the
     PileBelief head under shifted spatial evidence and wrong response history on the
     validation states (head and world model fixed; paper Fig. 4b-d)."""
-    from pbbench.protocols import interventions as iv
 
     dec = {s: ctx.view("decision", s, window="recent") for s in ("train", "calibration", "val")}
     values: dict[str, dict[str, list]] = {}
@@ -291,9 +288,6 @@ def fig_persistence(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     episodes, height MAE on held-out sequential targets; (b) the revisit study (table3);
     (c) recursive vs replay on real revisit histories (96 transitions, 12 vs 66 updates) and the
     latest-event-only cache at the ten-interaction endpoint."""
-    from pbbench.data import to_torch
-    from pbbench.protocols import persistence
-    from pbdata.dataset import TransitionView
 
     seq, rev = ctx.store("sequential"), ctx.store("revisit")
     idx = seq.index()

@@ -18,6 +18,7 @@ from pbbench.context import RunContext, key_of
 from pbbench.protocols import mpm
 from pbbench.train.mpm import CONDITIONS, MPM_MODEL, MPM_TRAIN, train_fold
 from pbdata.errors import StoreError
+from pbdata.splits import material_folds
 
 METRICS = ("height_mm", "V_l", "F_kn")
 PAPER_TABLE4 = {"Local": (18.721, 35.808, 3.804), "Fixed first three": (15.228, 47.602, 4.064),
@@ -42,7 +43,6 @@ SOURCE_15M = "mpm-15m"
 def fold_errors(ctx: RunContext) -> dict[int, pd.DataFrame]:
     """{seed: per-target errors of every fold} with a ``condition`` column (Local, Fixed first
     three, Recent three, In-view history); trained and evaluated once, then cached."""
-    from pbdata.splits import material_folds
 
     store = ctx.mpm_store()
     idx = store.index()

@@ -24,8 +24,10 @@ import pandas as pd
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
 from pbbench.errors import ConfigError
+from pbbench.models import build_model
 from pbbench.protocols import real
 from pbbench.protocols.metrics import J_REAL_HEIGHT_SCALE_M, J_REAL_VOLUME_SCALE_M3
+from pbbench.train import TensorData, TrainConfig, configure_torch, train_history, train_local
 from pbdata.errors import StoreError
 
 METRICS = ("height_mm", "volume_m3", "J_real")
@@ -65,7 +67,6 @@ def split_records(store) -> dict[str, np.ndarray]:
 
 def capacity_width(pilebelief_params: int) -> int:
     """Smallest Local width whose parameter count reaches ``pilebelief_params`` (bisection: the count grows with width)."""
-    from pbbench.models import build_model
 
     def size(w: int) -> int:
         return sum(p.numel() for p in build_model("local", config={"width": w}).parameters())
@@ -81,7 +82,6 @@ def capacity_width(pilebelief_params: int) -> int:
 
 def _train_selected(ctx: RunContext, data: dict, views: dict, seed: int, width: int | None = None):
     """(Local or widened Local, PileBelief or None, {label: chosen epoch fraction, dev J_real})."""
-    from pbbench.train import TrainConfig, configure_torch, train_history, train_local
 
     base = ctx.train_config(seed).epoch_scale
     configs = {"local": {"width": width}} if width is not None else {}
@@ -109,8 +109,6 @@ def _train_selected(ctx: RunContext, data: dict, views: dict, seed: int, width: 
 def seed_errors(ctx: RunContext) -> dict[int, dict]:
     """{seed: {"errors": per-target held-out errors of every condition, "chosen": selections,
     "shuffle": how the shuffled histories were matched}}, trained once per seed and cached."""
-    from pbbench.models import build_model
-    from pbbench.train import TensorData
 
     store = ctx.real_store()
     recs = split_records(store)
