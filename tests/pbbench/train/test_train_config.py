@@ -70,5 +70,5 @@ def test_key_dict_leaves_out_later_fields_at_their_defaults():
     """The paper config's key_dict is the pre-MPM field set; non-default later fields enter it."""
     assert TrainConfig().key_dict() == PAPER_KEY_DICT
     mpm = KEYED_CONFIGS["mpm"][0].key_dict()
-    assert mpm["outcome_scales"] == (0.2, 20.0, 0.2, 0.2) and mpm["height_loss_scale_m"] == 0.1
+    assert mpm["outcome_scales"] == [0.2, 20.0, 0.2, 0.2] and mpm["height_loss_scale_m"] == 0.1
     assert set(mpm) == set(PAPER_KEY_DICT) | {"outcome_scales", "height_loss_scale_m"}
