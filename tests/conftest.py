@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 
@@ -39,3 +42,16 @@ def make_episode(rng: np.random.Generator, episode_id: int, n: int, invalid: tup
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(0)
+
+
+@contextlib.contextmanager
+def single_thread() -> Iterator[None]:
+    """Small CPU kernels: one torch thread avoids oversubscription on a shared 2-core machine."""
+    import torch  # the pbdata tests never load torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)

@@ -14,7 +14,7 @@ from pbbench.tables import minislope
 
 @pytest.fixture(scope="module")
 def tmp_root(tmp_path_factory):
-    # one root per session, shared with test_within_group.py: table1's models train once
+    # one root per session, shared with protocols/test_within_group.py: table1's models train once
     return tmp_path_factory.getbasetemp() / "bench"
 
 

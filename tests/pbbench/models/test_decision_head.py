@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-from worldmodel_helpers import NAMES, single_thread
+from conftest import single_thread
+from worldmodel_helpers import NAMES
 
 from pbbench.models import build_model, obs_from_batch
 from pbbench.models.decision_head import DecisionHead, candidate_features, features_from_batch, select

@@ -6,7 +6,8 @@ import math
 
 import pytest
 import torch
-from worldmodel_helpers import make_models, single_thread
+from conftest import single_thread
+from worldmodel_helpers import make_models
 
 from pbbench.models import build_model, world_grid
 from pbbench.models.synthetic import random_batch

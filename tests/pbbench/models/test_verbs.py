@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 import torch
-from worldmodel_helpers import HISTORY, NAMES, make_models, single_thread
+from conftest import single_thread
+from worldmodel_helpers import HISTORY, NAMES, make_models
 
 from pbbench.models import MODELS, build_model, model_class, parameter_counts, rollout
 from pbbench.models.synthetic import random_batch

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from worldmodel_helpers import single_thread
+from conftest import single_thread
 
 from pbbench.models import world_grid
 

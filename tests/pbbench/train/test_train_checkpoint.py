@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from train_helpers import HISTORY, SMOKE, single_thread, structured_data
+from conftest import single_thread
+from train_helpers import HISTORY, SMOKE, structured_data
 
 from pbbench.leaderboard import RUNS
 from pbbench.models import LocalModel, build_model

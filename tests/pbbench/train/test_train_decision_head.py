@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from train_helpers import single_thread
+from conftest import single_thread
 
 from pbbench.models.decision_head import DecisionConfig, DecisionFeatures, select
 from pbbench.models.synthetic import random_batch

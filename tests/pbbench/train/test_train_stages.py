@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from conftest import single_thread
 from synthetic_store import structured_store
-from train_helpers import HISTORY, SMOKE, single_thread, structured_data
+from train_helpers import HISTORY, SMOKE, structured_data
 
 from pbbench.models import build_model, obs_from_batch
 from pbbench.protocols import onestep

@@ -3,11 +3,8 @@ tests/conftest.py for ``from conftest import ...`` elsewhere)."""
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from pathlib import Path
 
-import torch
 from synthetic_store import structured_store
 
 from pbbench.train import TensorData
@@ -16,17 +13,6 @@ from pbdata.dataset import TransitionView
 HISTORY = ("pilebelief", "convgru", "transformer")
 SMOKE = dict(local_epochs=6, residual_epochs=4, rollout_epochs=1)
 """Stage epochs of the short trainings in these tests."""
-
-
-@contextlib.contextmanager
-def single_thread() -> Iterator[None]:
-    """Small CPU kernels: one thread avoids oversubscription on a shared 2-core machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
 
 
 def structured_data(folder: Path) -> TensorData:
