@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import contextlib
+import math
 from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
+from pbdata.generators.minislope import MiniSlopeConfig, World, make_world
 from pbdata.schema import CROP_SHAPE, Episode, Record
+from pbdata.store import Store
 
 
 def make_record(rng: np.random.Generator, episode_id: int, t: int, *, source="test", scenario="unit",
@@ -55,3 +58,34 @@ def single_thread() -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(n)
+
+
+def scene_seed_store(folder) -> Store:
+    """24 eight-scoop segments, two per scene seed, three material groups, two sources; scoop 6 of
+    episode 3 invalid (the split and dataset tests' store)."""
+    rng = np.random.default_rng(1)
+    eps, eid = [], 0
+    for seed in range(12):
+        for _rep in range(2):  # two segments share each scene seed
+            eps.append(make_episode(rng, eid, 8, invalid=(6,) if eid == 3 else (),
+                                    scene_seed=seed, material_group=[1400, 1475, 1550][seed % 3],
+                                    source=f"src{seed % 2}"))
+            eid += 1
+    with Store.create(folder / "s.zarr", generator="test", config={}, hidden_fields=HIDDEN) as s:
+        s.append(eps)
+    return Store.open(folder / "s.zarr")
+
+
+@pytest.fixture(scope="module")
+def worlds() -> list[World]:
+    """Four MiniSlope worlds of the default config, one per geometry kind (seeds 0-3)."""
+    return [make_world(MiniSlopeConfig(), np.random.default_rng(seed), geometry=kind)
+            for seed, kind in enumerate(("heap", "ramp", "ridge", "face"))]
+
+
+def action_row(travel=2.0, depth=0.6, speed=1.25, curl=30.0, heading=0.0):
+    """One planned action as the models take it: (1, 8) [sin, cos of heading, travel m, depth m,
+    speed m/s, curl deg, entry x m, entry y m]."""
+    import torch
+
+    return torch.tensor([[math.sin(heading), math.cos(heading), travel, depth, speed, curl, 10.0, 10.0]])

@@ -3,11 +3,9 @@
 
 from __future__ import annotations
 
-import math
-
 import pytest
 import torch
-from conftest import single_thread
+from conftest import action_row, single_thread
 
 from pbbench.features import GRID, action_features, anchor_height_m, crop_channels, crop_uv_m, response_features
 
@@ -18,14 +16,10 @@ def one_thread():
         yield
 
 
-def _action(travel=2.0, depth=0.6, speed=1.25, curl=30.0, heading=0.0):
-    return torch.tensor([[math.sin(heading), math.cos(heading), travel, depth, speed, curl, 10.0, 10.0]])
-
-
 def test_sweep_raster_covers_the_planned_footprint():
     """Sweep weight is 1 inside u in [0, travel], |v| <= 0.7 m and 0 well outside; depth / 1.5 m; progress clipped."""
     h = torch.full((1, 33, 25), 2.0)
-    x = crop_channels(h, torch.ones(1, 33, 25, dtype=torch.bool), _action(travel=2.0, depth=0.6))[0]
+    x = crop_channels(h, torch.ones(1, 33, 25, dtype=torch.bool), action_row(travel=2.0, depth=0.6))[0]
     u, v = crop_uv_m()
     inside = (u >= 0.1) & (u <= 1.9) & (v.abs() <= 0.55)
     outside = (u < -0.2) | (u > 2.2) | (v.abs() > 0.95)
@@ -44,7 +38,7 @@ def test_height_channel_is_anchor_relative_and_masked():
     h = (5.0 + 0.3 * u).expand(33, 25)[None].clone()
     valid = torch.ones(1, 33, 25, dtype=torch.bool)
     valid[0, :, 0] = False
-    x = crop_channels(h, valid, _action())[0]
+    x = crop_channels(h, valid, action_row())[0]
     anchor = anchor_height_m(h, valid)
     assert abs(float(anchor) - 5.0) < 0.05  # mean near the entry (u = 0)
     torch.testing.assert_close(x[0][valid[0]], ((h[0] - anchor) / 3.0)[valid[0]])
@@ -53,7 +47,7 @@ def test_height_channel_is_anchor_relative_and_masked():
 
 def test_action_and_response_features_use_paper_scales():
     """Action features divide by [1, 1, 5 m, 1.2 m, 2.5 m/s, 60 deg]; responses by c, unmeasured zeroed."""
-    a = action_features(_action(travel=5.0, depth=1.2, speed=2.5, curl=60.0))
+    a = action_features(action_row(travel=5.0, depth=1.2, speed=2.5, curl=60.0))
     torch.testing.assert_close(a[0, 2:], torch.ones(4))
     r = response_features(torch.tensor([[1.5, 100.0, 0.5, 0.5]]), torch.tensor([[True, True, False, True]]))
     torch.testing.assert_close(r, torch.tensor([[1.0, 1.0, 0.0, 1.0]]))

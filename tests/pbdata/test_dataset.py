@@ -4,25 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import HIDDEN, make_episode
+from conftest import scene_seed_store
 
 from pbdata.dataset import TransitionView
-from pbdata.store import Store
 
 
 @pytest.fixture
 def store(tmp_path):
-    rng = np.random.default_rng(1)
-    eps, eid = [], 0
-    for seed in range(12):
-        for _rep in range(2):  # two segments share each scene seed
-            eps.append(make_episode(rng, eid, 8, invalid=(6,) if eid == 3 else (),
-                                    scene_seed=seed, material_group=[1400, 1475, 1550][seed % 3],
-                                    source=f"src{seed % 2}"))
-            eid += 1
-    with Store.create(tmp_path / "s.zarr", generator="test", config={}, hidden_fields=HIDDEN) as s:
-        s.append(eps)
-    return Store.open(tmp_path / "s.zarr")
+    return scene_seed_store(tmp_path)
 
 
 def test_view_history_tensors_and_no_future_leakage(store, tmp_path):

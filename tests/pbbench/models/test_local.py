@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import single_thread
+from conftest import action_row, single_thread
 
 from pbbench.models import LocalPrior, Obs
 
@@ -13,12 +13,6 @@ from pbbench.models import LocalPrior, Obs
 def one_thread():
     with single_thread():
         yield
-
-
-def _action(travel=2.0, depth=0.6, speed=1.25, curl=30.0, heading=0.0):
-    import math
-
-    return torch.tensor([[math.sin(heading), math.cos(heading), travel, depth, speed, curl, 10.0, 10.0]])
 
 
 
@@ -34,7 +28,7 @@ def test_prior_dimensions_and_outputs():
     assert [(c.in_channels, c.out_channels, c.kernel_size) for c in convs] == [(5, 24, (3, 3)), (24, 24, (3, 3)), (24, 24, (3, 3))]
     assert (p.action_mlp[0].in_features, p.action_mlp[0].out_features, p.action_mlp[2].out_features) == (6, 24, 24)
     obs = Obs(torch.randn(3, 33, 25), torch.rand(3, 33, 25) > 0.1, torch.tensor([[10.0, 10.0, 0.0]] * 3))
-    out = p(obs, _action().repeat(3, 1))
+    out = p(obs, action_row().repeat(3, 1))
     assert out.delta_m.shape == (3, 33, 25) and out.outcome_norm.shape == (3, 4)
     assert out.features.shape == (3, 33, 25, 24) and out.pooled.shape == (3, 48)
     torch.testing.assert_close(p.denormalise(p.normalise(torch.tensor([1.0, 50.0, 0.1, 0.2]))),

@@ -22,12 +22,6 @@ from pbdata.generators.minislope.world import Material
 CFG = MiniSlopeConfig()
 
 
-@pytest.fixture(scope="module")
-def worlds() -> list[World]:
-    return [make_world(CFG, np.random.default_rng(seed), geometry=kind)
-            for seed, kind in enumerate(("heap", "ramp", "ridge", "face"))]
-
-
 def _episode(world: World, seed: int, n: int):
     rng = np.random.default_rng(seed)
     for _ in range(n):

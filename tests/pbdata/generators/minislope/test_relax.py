@@ -8,18 +8,10 @@ import pytest
 from pbdata.generators.minislope import (
     QUANTUM_M,
     MiniSlopeConfig,
-    World,
-    make_world,
 )
 from pbdata.generators.minislope.relax import relax, relax_batch, relax_numpy_reference
 
 CFG = MiniSlopeConfig()
-
-
-@pytest.fixture(scope="module")
-def worlds() -> list[World]:
-    return [make_world(CFG, np.random.default_rng(seed), geometry=kind)
-            for seed, kind in enumerate(("heap", "ramp", "ridge", "face"))]
 
 
 def test_numba_kernel_equals_numpy_reference(worlds):

@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from pbdata.generators.minislope import (
     MiniSlopeConfig,
     ScanWindow,
-    World,
     crop_observation,
     crop_points,
     crop_support_mask,
@@ -19,12 +17,6 @@ from pbdata.generators.minislope import (
 )
 
 CFG = MiniSlopeConfig()
-
-
-@pytest.fixture(scope="module")
-def worlds() -> list[World]:
-    return [make_world(CFG, np.random.default_rng(seed), geometry=kind)
-            for seed, kind in enumerate(("heap", "ramp", "ridge", "face"))]
 
 
 def test_crop_shape_dtype_and_registration_round_trip(worlds):

@@ -2,23 +2,12 @@
 
 from __future__ import annotations
 
-import numpy as np
-import pytest
-
 from pbdata.generators.minislope import (
     MiniSlopeConfig,
-    World,
     hidden_params,
-    make_world,
 )
 
 CFG = MiniSlopeConfig()
-
-
-@pytest.fixture(scope="module")
-def worlds() -> list[World]:
-    return [make_world(CFG, np.random.default_rng(seed), geometry=kind)
-            for seed, kind in enumerate(("heap", "ramp", "ridge", "face"))]
 
 
 def test_world_copy_is_independent_and_hidden_params_complete(worlds):
