@@ -4,7 +4,7 @@ over the scene groups of each material, then over materials; paired bootstrap ov
 Inputs are per-target absolute errors with their grouping columns; outputs are plain floats,
 so the same functions serve table4 (all held-out targets), table7 (per material), table8
 (the second collection wave) and table9 (15 m scenes). Each fold's models are trained by
-``pbbench.train.mpm.train_fold``; the folds themselves are the MPM tables' (``pbbench.mpm_tables``).
+``pbbench.train.mpm.train_fold``; the folds themselves are the MPM tables' (``pbbench.tables.mpm``).
 """
 
 from __future__ import annotations
