@@ -282,7 +282,8 @@ class RunContext:
         return load_or_train(self.store(panel), self.records(panel, split), cfg, self.root / self.scale / "ckpt",
                              window, k)
 
-    def view(self, panel: str, split: str, window: str = "all", k: int = 3):
+    def transitions(self, panel: str, split: str, window: str = "all", k: int = 3) -> TransitionView:
+        """The records of ``split`` of ``panel`` (targets only for matched panels) with their history windows."""
         return TransitionView(self.store(panel), self.records(panel, split), window=window, k=k)
 
     # -------------------------------------------------------------- caching

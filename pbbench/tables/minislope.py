@@ -33,8 +33,8 @@ def table1(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     targets also the within-group R^2 of V, F, dH and J_within (``onestep.within_group_scores``)."""
     keys = ("J1", "J1:5", "regret", "top1", "pairwise", *onestep.WITHIN_GROUP_METRICS)
     values = {m: {k: [] for k in keys} for m in MODELS}
-    val = ctx.view("tiles", "val", window="recent")
-    dec = {s: ctx.view("decision", s, window="recent") for s in ("train", "calibration", "val")}
+    val = ctx.transitions("tiles", "val", window="recent")
+    dec = {s: ctx.transitions("decision", s, window="recent") for s in ("train", "calibration", "val")}
     for seed in ctx.seeds:
         models = ctx.trained("tiles", "train", seed, window="recent")
         for name in MODELS:
@@ -90,7 +90,7 @@ def table2(ctx: RunContext) -> tuple[list[lb.Row], dict]:
         "PileBelief": ("sparse", None), "Shifted spatial": ("sparse", iv.shifted_spatial),
         "Misaligned action": ("sparse", iv.misaligned_action), "Wrong response": ("sparse", iv.wrong_response),
     }
-    val = ctx.view("tiles", "val", window="recent")
+    val = ctx.transitions("tiles", "val", window="recent")
     reported = (*TABLE2_METRICS, *onestep.WITHIN_GROUP_METRICS)
     values = {a: {m: [] for m in reported} for a in arms}
     tiles = {"sparse": [], "dense": []}
@@ -171,7 +171,7 @@ def table6(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     disabled inputs zeroed, same initialisation, batch order and 35-epoch budget (App. priors)."""
 
     store = ctx.store("ablation")
-    train, val = ctx.view("ablation", "train", window="recent"), ctx.view("ablation", "val", window="recent")
+    train, val = ctx.transitions("ablation", "train", window="recent"), ctx.transitions("ablation", "val", window="recent")
     values = {a: {m: [] for m in TABLE6_METRICS} for a in ARMS}
     for seed in ctx.seeds:
         cfg = ctx.train_config(seed)
@@ -245,7 +245,7 @@ def fig_decision(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     PileBelief head under shifted spatial evidence and wrong response history on the
     validation states (head and world model fixed; paper Fig. 4b-d)."""
 
-    dec = {s: ctx.view("decision", s, window="recent") for s in ("train", "calibration", "val")}
+    dec = {s: ctx.transitions("decision", s, window="recent") for s in ("train", "calibration", "val")}
     values: dict[str, dict[str, list]] = {}
     for seed in ctx.seeds:
         models = ctx.trained("tiles", "train", seed, window="recent")
