@@ -1,4 +1,5 @@
-"""`pbdata` command line: generate, import-scans, render-scans, info, validate, view.
+"""`pbdata` command line: generate, import-scans, render-scans, info, validate, view, select, merge, export,
+stats.
 
 Entry points only wire parts together; the work lives in pbdata's modules.
 """
@@ -9,7 +10,7 @@ import argparse
 import json
 import sys
 
-from pbdata import generate
+from pbdata import generate, ops
 from pbdata.config import add_flags, flag_values
 from pbdata.errors import PbdataError
 from pbdata.generators.minislope import panels
@@ -73,7 +74,112 @@ def _parser() -> argparse.ArgumentParser:
     mpm.add_argument("--time-budget", type=_positive_float, default=None, metavar="SECONDS",
                      help="stop cleanly at a scoop checkpoint before this many seconds have passed; --resume continues")
     _scan_parsers(sub)
+    _ops_parsers(sub)
     return p
+
+
+EXIT_OPS = 2  # select / merge / export / stats: bad input (as a bad flag), nothing written
+OPS_COMMANDS = ("select", "merge", "export", "stats")
+
+
+def _ops_parsers(sub) -> None:
+    """`select`, `merge`, `export`, `stats` (pbdata.ops, docs/collections.md)."""
+    sel = sub.add_parser(
+        "select", help="write the records matching filters (with their history) into a new store",
+        description="Keep, of each episode with a matching record, its records 1..t_last (t_last its last "
+                    "matching scoop): earlier records are the matching ones' history. Filters combine with AND; "
+                    "a repeated filter matches any of its values.")
+    sel.add_argument("store", help="path of a pbdata zarr store")
+    sel.add_argument("--out", required=True, help="path of the store to write")
+    sel.add_argument("--material-group", type=int, action="append", default=[], metavar="KG_M3",
+                     help="material group label (reference density), e.g. 1400")
+    sel.add_argument("--source", action="append", default=[], help="data source, e.g. minislope")
+    sel.add_argument("--scenario", action="append", default=[], help="scenario or panel name")
+    sel.add_argument("--collection", action="append", default=[], help="collection wave label")
+    sel.add_argument("--episode", type=int, action="append", default=[], metavar="ID", help="episode_id")
+    sel.add_argument("--split", action="append", default=[],
+                     help="split: the store's named split, else pbdata.splits.segment_split with --split-seed")
+    sel.add_argument("--split-seed", type=_non_negative, default=0, help="seed of segment_split (default 0)")
+    validity = sel.add_mutually_exclusive_group()
+    validity.add_argument("--valid", dest="valid", action="store_const", const=True, default=None,
+                          help="only valid records")
+    validity.add_argument("--invalid", dest="valid", action="store_const", const=False, help="only invalid records")
+    sel.add_argument("--scoops", type=_scoop_range, default=(None, None), metavar="FIRST:LAST",
+                     help="scoop_index range, inclusive, either end open (e.g. 2:5, 3:, :4)")
+    sel.add_argument("--overwrite", action="store_true", help="replace an existing pbdata store at --out")
+
+    mrg = sub.add_parser("merge", help="merge stores of one schema version into a new store",
+                         description="Episode ids stay unique (renamed only on collision, the mapping in the output's "
+                                     "config); the content hash does not depend on the order of the stores.")
+    mrg.add_argument("stores", nargs="+", help="paths of two or more pbdata zarr stores")
+    mrg.add_argument("--out", required=True, help="path of the store to write")
+    mrg.add_argument("--overwrite", action="store_true", help="replace an existing pbdata store at --out")
+
+    exp = sub.add_parser("export", help="export scalars and outcomes as a table, crops as arrays",
+                         description="parquet: OUT and the crops in OUT with suffix .crops.npz; npz: one file with "
+                                     "the table columns and the crops (N, 33, 25).")
+    exp.add_argument("store", help="path of a pbdata zarr store")
+    exp.add_argument("--format", required=True, choices=ops.EXPORT_FORMATS, help="parquet (pyarrow) or npz")
+    exp.add_argument("--out", required=True, help="path of the file to write")
+    exp.add_argument("--overwrite", action="store_true", help="replace existing files at --out")
+
+    st = sub.add_parser("stats", help="per-field mean/std/min/max/quantiles of valid records, saved in the store",
+                        description="One streaming pass; saved in the store's attributes (outside its content hash) "
+                                    "and read back by pbdata.ops.stats(store, split).")
+    st.add_argument("store", help="path of a pbdata zarr store")
+    st.add_argument("--split", default=None, help="only this split's records (train, dev, test, ...)")
+    st.add_argument("--split-seed", type=_non_negative, default=0, help="seed of segment_split (default 0)")
+    st.add_argument("--json", action="store_true", help="print the statistics as JSON")
+
+
+def _scoop_range(text: str) -> tuple[int | None, int | None]:
+    first, sep, last = text.partition(":")
+    try:
+        lo = int(first) if first else None
+        hi = int(last) if last else None
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected FIRST:LAST scoop indices, e.g. 2:5, got {text!r}") from None
+    if not sep or (lo is not None and lo < 1) or (lo is not None and hi is not None and hi < lo):
+        raise argparse.ArgumentTypeError(f"expected FIRST:LAST with 1 <= FIRST <= LAST, e.g. 2:5, got {text!r}")
+    return lo, hi
+
+
+def _run_ops(args: argparse.Namespace) -> int:
+    try:
+        if args.command == "select":
+            s = ops.select(args.store, args.out, material_group=args.material_group, source=args.source,
+                           scenario=args.scenario, collection=args.collection, valid=args.valid,
+                           scoop_min=args.scoops[0], scoop_max=args.scoops[1], episode=args.episode,
+                           split=args.split, split_seed=args.split_seed, overwrite=args.overwrite)
+            kept = s.config["records"]
+            print(f"{args.out}: {s.n_records} records ({kept['matched']} matching, {kept['history_context']} "
+                  f"earlier history), {s.n_episodes} segments, hash {s.content_hash[:16]}")
+        elif args.command == "merge":
+            s = ops.merge(args.stores, args.out, overwrite=args.overwrite)
+            print(f"{args.out}: {s.n_records} records, {s.n_episodes} segments ({len(s.config['renamed'])} renamed), "
+                  f"hash {s.content_hash[:16]}")
+        elif args.command == "export":
+            paths = ops.export(args.store, args.out, args.format, overwrite=args.overwrite)
+            print(", ".join(map(str, paths)))
+        else:
+            r = ops.stats(args.store, args.split, args.split_seed)
+            print(json.dumps(r, indent=2) if args.json else _format_stats(r))
+        return 0
+    except PbdataError as e:
+        print(f"pbdata: error: {e}", file=sys.stderr)
+        return EXIT_OPS
+
+
+def _format_stats(r: dict) -> str:
+    lines = [f"{r['records']} valid records" + (f" of split {r['split']}" if r["split"] else "")]
+    lines.append(f"{'field':<34}{'count':>10}{'mean':>12}{'std':>12}{'min':>12}{'median':>12}{'max':>12}")
+    f = lambda x: f"{x:>12.4g}" if x is not None else f"{'-':>12}"  # noqa: E731
+    for name, s in r["fields"].items():
+        for j, comp in enumerate(s["components"]):
+            label = name if comp == name else f"{name}.{comp}"
+            lines.append(f"{label:<34}{s['count'][j]:>10}{f(s['mean'][j])}{f(s['std'][j])}{f(s['min'][j])}"
+                         f"{f(s['quantiles']['0.5'][j])}{f(s['max'][j])}")
+    return "\n".join(lines)
 
 
 def _scan_parsers(sub) -> None:
@@ -266,6 +372,8 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     if args.command in ("import-scans", "render-scans"):
         return _run_scans(args)
+    if args.command in OPS_COMMANDS:
+        return _run_ops(args)
     raise AssertionError(args.command)  # argparse rejects unknown commands
 
 

@@ -1,0 +1,525 @@
+"""Editing collections: select, merge, export and per-field statistics, all streaming.
+
+Each operation reads its inputs a batch of records at a time (``batch_records``, default one
+shard of 1024 records) and writes derived stores through ``Store.create`` / ``Store.append``,
+so peak memory is a few batches plus the scalar index (one row per record).
+
+Rules:
+- ``select`` keeps, of every episode with a matching record, its records 1..t_last (t_last the
+  last matching scoop): earlier records stay because they are the matching records' history,
+  and ``scoop_index`` stays 1..n. A ``TransitionView`` over the derived store therefore gives
+  the matched records exactly the batches it gives them over the parent. Episodes kept whole
+  keep their digests, so their content is provably the parent's.
+- ``merge`` orders episodes by (episode_id, digest); where ids collide, the smallest digest
+  keeps the id and the others get fresh ids above every input's largest, in the same order;
+  an episode identical in two inputs (same digest) is kept once. The output and its content
+  hash depend only on the set of input episodes, never on the argument order.
+- Every derived store's ``config`` is its provenance: the operation, its arguments, and each
+  parent's path, content hash, generator and config.
+
+Bad input raises ``OpsError`` (one line, the CLI exits 2) before anything is written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import zipfile
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import zarr
+
+from pbdata import splits
+from pbdata.errors import PbdataError
+from pbdata.schema import FIELD_BY_NAME, OUTCOME_NAMES, REQUIRED_FIELDS, SCALAR_FIELDS
+from pbdata.store import RECORD_SHARD, Store
+
+STATS_ATTR = "pilebelief_stats"
+QUANTILES = (0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99)
+HIST_BINS = 4096
+CROP_FIELDS = ("pre_height_m", "post_height_m", "pre_valid", "post_valid")
+EXPORT_FORMATS = ("parquet", "npz")
+
+
+class OpsError(PbdataError):
+    """Bad input to select, merge, export or stats (the CLI prints it and exits 2)."""
+
+
+class _Columns:
+    """An episode as columns, for ``Store.append`` (which needs ``len`` and ``columns()``)."""
+
+    __slots__ = ("data", "hidden")
+
+    def __init__(self, data: dict[str, np.ndarray], hidden: dict[str, np.ndarray]):
+        self.data, self.hidden = data, hidden
+
+    def __len__(self) -> int:
+        return len(self.data["episode_id"])
+
+    def columns(self) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+        return dict(self.data), dict(self.hidden)
+
+
+def _parent(store: Store) -> dict:
+    return {"path": str(store.path), "content_hash": store.content_hash, "generator": store.meta["generator"],
+            "schema_version": store.meta["schema_version"], "config": store.config}
+
+
+def _check_out(out: str | os.PathLike, overwrite: bool, inputs: Sequence[Store] = ()) -> Path:
+    out = Path(out)
+    if any(out.resolve() == Path(s.path).resolve() for s in inputs):
+        raise OpsError(f"{out}: is also an input; write to another --out")
+    if out.exists() and not overwrite:
+        raise OpsError(f"{out}: already exists; pass --overwrite to replace it or choose another --out")
+    return out
+
+
+def _create_like(store: Store, out: Path, generator: str, config: Mapping, overwrite: bool,
+                 records: int, batches: int) -> Store:
+    optional = [n for n in store.fields if n not in REQUIRED_FIELDS]
+    hidden = {n: (d, tuple(s)) for n, (d, s) in store.meta["hidden_fields"].items()}
+    return Store.create(out, generator=generator, config=config, optional_fields=optional, hidden_fields=hidden,
+                        grid=store.grid, mode="overwrite" if overwrite else "create", planned_units=batches,
+                        planned_records=records)
+
+
+def _read_records(store: Store, rows: np.ndarray) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Every data and hidden field of record numbers ``rows`` (increasing): (len(rows), ...) each."""
+    lo, hi = int(rows[0]), int(rows[-1]) + 1
+    sel: slice | np.ndarray = slice(lo, hi) if hi - lo == len(rows) else rows
+    data = {n: store.read(n, sel) for n in store.fields}
+    hidden = {n: store.read_hidden(n, sel) for n in store.hidden_fields}
+    return data, hidden
+
+
+def _batches(lengths: Sequence[int], batch_records: int) -> list[list[int]]:
+    """Positions of consecutive items grouped so each group holds <= batch_records (at least one item)."""
+    out, cur, n = [], [], 0
+    for i, k in enumerate(lengths):
+        if cur and n + k > batch_records:
+            out.append(cur)
+            cur, n = [], 0
+        cur.append(i)
+        n += k
+    return out + ([cur] if cur else [])
+
+
+# ----------------------------------------------------------------------------- select
+def _values(index: pd.DataFrame, column: str, wanted: Sequence, flag: str) -> np.ndarray:
+    have = index[column].to_numpy()
+    known = sorted(set(have.tolist()))
+    unknown = [w for w in wanted if w not in set(known)]
+    if unknown:
+        raise OpsError(f"{flag} {unknown[0]}: not in this store; it holds {', '.join(map(str, known))}")
+    return np.isin(have, list(wanted))
+
+
+def record_split(store: Store, index: pd.DataFrame, seed: int = 0) -> np.ndarray:
+    """(N,) split name per record: the store's named split (field ``split``) when it has one,
+    else ``splits.segment_split(index, seed)``."""
+    return splits.named_split(index) if "split" in index else splits.segment_split(index, seed)
+
+
+def select(
+    src: str | os.PathLike,
+    out: str | os.PathLike,
+    *,
+    material_group: Sequence[int] = (),
+    source: Sequence[str] = (),
+    scenario: Sequence[str] = (),
+    collection: Sequence[str] = (),
+    valid: bool | None = None,
+    scoop_min: int | None = None,
+    scoop_max: int | None = None,
+    episode: Sequence[int] = (),
+    split: Sequence[str] = (),
+    split_seed: int = 0,
+    overwrite: bool = False,
+    batch_records: int = RECORD_SHARD,
+) -> Store:
+    """Write the records of ``src`` matching every given filter (and their history) to ``out``."""
+    store = Store.open(src)
+    out = _check_out(out, overwrite, [store])
+    index = store.index()
+    mask = np.ones(len(index), dtype=bool)
+    for column, wanted, flag in (("material_group", material_group, "--material-group"), ("source", source, "--source"),
+                                 ("scenario", scenario, "--scenario"), ("collection", collection, "--collection"),
+                                 ("episode_id", episode, "--episode")):
+        if wanted:
+            mask &= _values(index, column, wanted, flag)
+    if split:
+        names = record_split(store, index, split_seed)
+        mask &= _values(pd.DataFrame({"split": names}), "split", split, "--split")
+    if valid is not None:
+        mask &= index["valid"].to_numpy().astype(bool) == valid
+    t = index["scoop_index"].to_numpy()
+    if scoop_min is not None:
+        mask &= t >= scoop_min
+    if scoop_max is not None:
+        mask &= t <= scoop_max
+    matched = np.flatnonzero(mask)
+    if not matched.size:
+        raise OpsError(f"select: no record of {store.path} matches these filters; `pbdata info {store.path}` "
+                       "lists its groups, sources and scenarios")
+    starts = store.episode_starts()
+    ep_of = np.searchsorted(starts, matched, side="right") - 1
+    last = pd.Series(matched).groupby(ep_of).max()  # episode -> its last matching record
+    ranges = [(int(starts[e]), int(r) + 1) for e, r in last.items()]  # records 1..t_last of each episode
+    total = sum(hi - lo for lo, hi in ranges)
+    groups = _batches([hi - lo for lo, hi in ranges], batch_records)
+    args = {"material_group": list(material_group), "source": list(source), "scenario": list(scenario),
+            "collection": list(collection), "valid": valid, "scoop_min": scoop_min, "scoop_max": scoop_max,
+            "episode": list(episode), "split": list(split), "split_seed": split_seed}
+    config = {"operation": "select", "arguments": args, "parents": [_parent(store)],
+              "records": {"matched": int(matched.size), "history_context": total - int(matched.size)}}
+    with _create_like(store, out, "pbdata.select", config, overwrite, total, len(groups)) as dst:
+        for u, group in enumerate(groups, start=1):
+            rows = np.concatenate([np.arange(*ranges[i]) for i in group])
+            data, hidden = _read_records(store, rows)
+            eps, pos = [], 0
+            for i in group:
+                k = ranges[i][1] - ranges[i][0]
+                eps.append(_Columns({n: a[pos:pos + k] for n, a in data.items()},
+                                    {n: a[pos:pos + k] for n, a in hidden.items()}))
+                pos += k
+            dst.append(eps, units_done=u)
+    return Store.open(out)
+
+
+# ------------------------------------------------------------------------------ merge
+def schema_version_of(path: str | os.PathLike) -> str | None:
+    """The schema version a store's zarr.json declares, without opening it (None if unreadable)."""
+    try:
+        doc = json.loads((Path(path) / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return doc.get("attributes", {}).get("pilebelief", {}).get("schema_version")
+
+
+def merge(inputs: Sequence[str | os.PathLike], out: str | os.PathLike, *, overwrite: bool = False,
+          batch_records: int = RECORD_SHARD) -> Store:
+    """Write every episode of ``inputs`` to ``out``, ids unique, order-independent (module docstring)."""
+    if len(inputs) < 2:
+        raise OpsError("merge: give at least two stores, e.g. `pbdata merge A B --out C`")
+    versions = {str(p): schema_version_of(p) for p in inputs}
+    if len(set(versions.values())) > 1:
+        listed = ", ".join(f"{p} is {v}" for p, v in versions.items())
+        raise OpsError(f"merge: stores of several schema versions ({listed}); migrate the older ones first "
+                       "with `pbdata migrate STORE --out NEW`")
+    stores = [Store.open(p) for p in inputs]
+    out = _check_out(out, overwrite, stores)
+    first = stores[0]
+    for s in stores[1:]:
+        for what, a, b in (("fields", first.fields, s.fields), ("hidden fields", first.meta["hidden_fields"],
+                           s.meta["hidden_fields"]), ("crop grid", first.meta["grid"], s.meta["grid"])):
+            if a != b:
+                raise OpsError(f"merge: {s.path} has other {what} than {first.path}; merge stores of one kind "
+                               "(e.g. MiniSlope with MiniSlope)")
+    entries = {}  # (episode_id, digest hex) -> (store number, episode number, length); duplicates kept once
+    for i, s in enumerate(stores):
+        starts = s.episode_starts()
+        ids = s.read("episode_id", starts[:-1])
+        for e, (eid, d) in enumerate(zip(ids, s.read_digests())):
+            entries.setdefault((int(eid), bytes(d).hex()), (i, e, int(starts[e + 1] - starts[e])))
+    keys = sorted(entries)
+    next_id = max(k[0] for k in keys) + 1
+    new_id, renamed, seen = {}, [], set()
+    for key in keys:  # sorted by (id, digest): the first of each id keeps it
+        if key[0] in seen:
+            new_id[key] = next_id
+            s = stores[entries[key][0]]
+            renamed.append({"parent": s.content_hash, "episode_id": key[0], "new_episode_id": next_id})
+            next_id += 1
+        else:
+            new_id[key] = key[0]
+            seen.add(key[0])
+    order = sorted(keys, key=lambda k: new_id[k])
+    total = sum(entries[k][2] for k in order)
+    groups = _batches([entries[k][2] for k in order], batch_records)
+    parents = sorted((_parent(s) for s in stores), key=lambda p: p["content_hash"])
+    config = {"operation": "merge", "arguments": {"inputs": len(stores)}, "parents": parents,
+              "renamed": renamed, "duplicates_dropped": sum(s.n_episodes for s in stores) - len(keys)}
+    with _create_like(first, out, "pbdata.merge", config, overwrite, total, len(groups)) as dst:
+        for u, group in enumerate(groups, start=1):
+            dst.append(_merge_batch(stores, [order[j] for j in group], entries, new_id), units_done=u)
+    return Store.open(out)
+
+
+def _merge_batch(stores, keys, entries, new_id) -> list[_Columns]:
+    """The episodes ``keys`` as columns, read with one call per field and input store."""
+    by_store: dict[int, list] = {}
+    for key in keys:
+        by_store.setdefault(entries[key][0], []).append(key)
+    columns = {}
+    for i, ks in by_store.items():
+        s = stores[i]
+        starts = s.episode_starts()
+        ks = sorted(ks, key=lambda k: entries[k][1])
+        rows = np.concatenate([np.arange(starts[entries[k][1]], starts[entries[k][1] + 1]) for k in ks])
+        data, hidden = _read_records(s, rows)
+        pos = 0
+        for k in ks:
+            n = entries[k][2]
+            d = {f: a[pos:pos + n] for f, a in data.items()}
+            if new_id[k] != k[0]:
+                d["episode_id"] = np.full(n, new_id[k], dtype=d["episode_id"].dtype)
+            columns[k] = _Columns(d, {f: a[pos:pos + n] for f, a in hidden.items()})
+            pos += n
+    return [columns[k] for k in keys]
+
+
+# ----------------------------------------------------------------------------- export
+def _table_columns(store: Store) -> list[tuple[str, str, int | None]]:
+    """(column, field, component or None): scalars, then vector fields one column a component."""
+    cols = [(n, n, None) for n in SCALAR_FIELDS if n in store.fields]
+    cols += [(c, "outcome", j) for j, c in enumerate(OUTCOME_NAMES)]  # bare names, as in Store.index()
+    for name in ("outcome_measured", "action", "action_to_world"):
+        cols += [(f"{name}_{c}", name, j) for j, c in enumerate(FIELD_BY_NAME[name].components)]
+    return cols
+
+
+def _chunks(n: int, batch_records: int) -> Iterator[slice]:
+    for lo in range(0, n, batch_records):
+        yield slice(lo, min(n, lo + batch_records))
+
+
+class _NpzWriter:
+    """Writes an .npz one array at a time, each from chunks, without holding the array."""
+
+    def __init__(self, path: Path):
+        self.zip = zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1, allowZip64=True)
+
+    def array(self, name: str, dtype: np.dtype, shape: tuple[int, ...], chunks: Iterator[np.ndarray]) -> None:
+        with self.zip.open(f"{name}.npy", "w", force_zip64=True) as f:
+            header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": shape}
+            np.lib.format.write_array_header_2_0(f, header)
+            for c in chunks:
+                f.write(np.ascontiguousarray(c, dtype=dtype).tobytes())
+
+    def close(self) -> None:
+        self.zip.close()
+
+
+def _column(store: Store, field: str, j: int | None, sl: slice) -> np.ndarray:
+    a = store.read(field, sl)
+    return a if j is None else a[:, j]
+
+
+def export(src: str | os.PathLike, out: str | os.PathLike, fmt: str, *, overwrite: bool = False,
+           batch_records: int = RECORD_SHARD) -> list[Path]:
+    """Write the table (scalars, outcomes, actions, transforms) and the crops of ``src``.
+
+    ``parquet``: OUT (one row group per batch) and the crops in OUT with suffix ``.crops.npz``;
+    ``npz``: one OUT.npz holding the table columns and the crops ``(N, 33, 25)`` with ``record``.
+    """
+    if fmt not in EXPORT_FORMATS:
+        raise OpsError(f"--format {fmt}: expected one of {', '.join(EXPORT_FORMATS)}")
+    store = Store.open(src)
+    out = Path(out)
+    paths = [out, out.with_suffix(".crops.npz")] if fmt == "parquet" else [out]
+    for p in paths:
+        _check_out(p, overwrite)
+    n = store.n_records
+    cols = _table_columns(store)
+    tmp = [p.with_name(f".{p.name}.partial") for p in paths]  # renamed at the end: a failure leaves nothing
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        if fmt == "parquet":
+            _write_parquet(store, cols, tmp[0], batch_records)
+            crops = _NpzWriter(tmp[1])
+        else:
+            crops = _NpzWriter(tmp[0])
+            for name, field, j in cols:
+                dtype = FIELD_BY_NAME[field].np_dtype
+                if dtype.kind == "O":
+                    width = max([1] + [len(s) for s in store.read(field)])
+                    dtype = np.dtype(f"<U{width}")
+                crops.array(name, dtype, (n,), (_column(store, field, j, sl) for sl in _chunks(n, batch_records)))
+        crops.array("record", np.dtype("int64"), (n,), (np.arange(sl.start, sl.stop) for sl in _chunks(n, batch_records)))
+        for name in CROP_FIELDS:
+            f = FIELD_BY_NAME[name]
+            crops.array(name, f.np_dtype, (n, *f.shape), (store.read(name, sl) for sl in _chunks(n, batch_records)))
+        crops.close()
+        for t, p in zip(tmp, paths):
+            os.replace(t, p)
+    finally:
+        for t in tmp:
+            t.unlink(missing_ok=True)
+    return paths
+
+
+def _write_parquet(store: Store, cols, path: Path, batch_records: int) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    writer = None
+    meta = {"pilebelief": json.dumps({"source_store": _parent(store)})}
+    try:
+        for sl in _chunks(store.n_records, batch_records):
+            read = {}
+            table = {}
+            for name, field, j in cols:
+                if field not in read:
+                    read[field] = store.read(field, sl)
+                table[name] = read[field] if j is None else read[field][:, j]
+            t = pa.table({k: pa.array(v.tolist() if v.dtype == object else v) for k, v in table.items()})
+            if writer is None:
+                writer = pq.ParquetWriter(path, t.schema.with_metadata(meta))
+            writer.write_table(t)
+    finally:
+        if writer is not None:
+            writer.close()
+
+
+# ------------------------------------------------------------------------------ stats
+class _Moments:
+    """Per-component count, mean, M2 (Chan et al.'s parallel update), min, max, and a histogram
+    whose range doubles as values arrive outside it (bins merged pairwise), so one pass suffices.
+    A quantile read from it is off by at most one final bin width (``quantile_error``)."""
+
+    def __init__(self, components: int):
+        c = components
+        self.n = np.zeros(c)
+        self.mean = np.zeros(c)
+        self.m2 = np.zeros(c)
+        self.lo_v = np.full(c, np.inf)
+        self.hi_v = np.full(c, -np.inf)
+        self.h_lo = np.full(c, np.nan)  # histogram's lower edge, per component
+        self.h_w = np.full(c, np.nan)  # bin width
+        self.counts = np.zeros((c, HIST_BINS), dtype=np.int64)
+
+    def update(self, x: np.ndarray) -> None:
+        """x: (n, C) float64, NaN where absent."""
+        for c in range(x.shape[1]):
+            v = x[:, c]
+            v = v[np.isfinite(v)]
+            if not v.size:
+                continue
+            k, m = v.size, v.mean()
+            d = m - self.mean[c]
+            tot = self.n[c] + k
+            self.m2[c] += ((v - m) ** 2).sum() + d * d * self.n[c] * k / tot
+            self.mean[c] += d * k / tot
+            self.n[c] = tot
+            lo, hi = v.min(), v.max()
+            self.lo_v[c], self.hi_v[c] = min(self.lo_v[c], lo), max(self.hi_v[c], hi)
+            self._histogram(c, v, lo, hi)
+
+    def _histogram(self, c: int, v: np.ndarray, lo: float, hi: float) -> None:
+        if np.isnan(self.h_lo[c]):
+            self.h_lo[c] = lo
+            self.h_w[c] = max(hi - lo, abs(lo) * 1e-6, 1e-12) / (HIST_BINS - 1)
+        half = HIST_BINS // 2
+        while lo < self.h_lo[c] or hi >= self.h_lo[c] + HIST_BINS * self.h_w[c]:
+            merged = self.counts[c].reshape(half, 2).sum(axis=1)
+            if lo < self.h_lo[c]:  # grow downwards
+                self.counts[c] = np.concatenate([np.zeros(half, dtype=np.int64), merged])
+                self.h_lo[c] -= HIST_BINS * self.h_w[c]
+            else:
+                self.counts[c] = np.concatenate([merged, np.zeros(half, dtype=np.int64)])
+            self.h_w[c] *= 2
+        b = np.minimum(((v - self.h_lo[c]) / self.h_w[c]).astype(np.int64), HIST_BINS - 1)
+        self.counts[c] += np.bincount(b, minlength=HIST_BINS)
+
+    def result(self) -> dict[str, Any]:
+        q = {}
+        for p in QUANTILES:
+            vals = []
+            for c in range(len(self.n)):
+                if not self.n[c]:
+                    vals.append(None)
+                    continue
+                cum = np.cumsum(self.counts[c])
+                target = p * cum[-1]
+                b = int(np.searchsorted(cum, target))
+                before = cum[b - 1] if b else 0
+                frac = (target - before) / max(self.counts[c, b], 1)
+                est = self.h_lo[c] + (b + frac) * self.h_w[c]
+                vals.append(float(np.clip(est, self.lo_v[c], self.hi_v[c])))
+            q[str(p)] = vals
+        ok = self.n > 0
+        none = lambda a: [float(x) if o else None for x, o in zip(a, ok)]  # noqa: E731
+        return {"count": [int(x) for x in self.n], "mean": none(self.mean),
+                "std": none(np.sqrt(self.m2 / np.maximum(self.n, 1))), "min": none(self.lo_v), "max": none(self.hi_v),
+                "quantiles": q, "quantile_error": none(self.h_w)}
+
+
+def stats_fields(store: Store) -> list[str]:
+    """Float fields of ``store`` that statistics cover."""
+    return [n for n in store.fields if FIELD_BY_NAME[n].np_dtype.kind == "f"]
+
+
+def _stats_key(split: str | None, seed: int) -> str:
+    return "all" if split is None else f"{split}@seed{seed}"
+
+
+def compute_stats(store: Store, split: str | None = None, split_seed: int = 0,
+                  batch_records: int = RECORD_SHARD) -> dict[str, Any]:
+    """Per-field statistics over the valid records (of ``split``), one streaming pass.
+
+    Each field gives per-component (crop fields: over all cells) count, mean, std (population),
+    min, max, quantiles ``QUANTILES`` and their error bound; NaN values (unmeasured or masked) are
+    left out. A record that is not valid is left out entirely, as training targets leave it out.
+    """
+    index = store.index()
+    keep = index["valid"].to_numpy().astype(bool)
+    if split is not None:
+        names = record_split(store, index, split_seed)
+        keep &= _values(pd.DataFrame({"split": names}), "split", [split], "--split")
+    fields = stats_fields(store)
+    width = {n: FIELD_BY_NAME[n].shape[-1] if FIELD_BY_NAME[n].components else 1 for n in fields}
+    acc = {n: _Moments(width[n]) for n in fields}
+    for sl in _chunks(store.n_records, batch_records):
+        rows = keep[sl]
+        if not rows.any():
+            continue
+        for n in fields:
+            a = store.read(n, sl)[rows].astype(np.float64)
+            policy = FIELD_BY_NAME[n].nan
+            if policy.startswith("masked:"):  # cells outside the mask hold no measurement
+                a[~store.read(policy.split(":", 1)[1], sl)[rows]] = np.nan
+            acc[n].update(a.reshape(-1, width[n]))  # (records * cells, components)
+    out = {"records": int(keep.sum()), "split": split, "split_seed": split_seed, "histogram_bins": HIST_BINS,
+           "fields": {}}
+    for n in fields:
+        r = acc[n].result()
+        r["components"] = list(FIELD_BY_NAME[n].components) or [n]
+        out["fields"][n] = r
+    return out
+
+
+def stats(store: Store | str | os.PathLike, split: str | None = None, split_seed: int = 0,
+          save: bool = True) -> dict[str, Any]:
+    """The stored statistics of ``store`` (for ``split``), computed and saved first when absent
+    or made for other content. Saved in the root attribute ``pilebelief_stats`` beside the store's
+    ``pilebelief`` attributes, keyed by the content hash, so the hash itself never changes."""
+    store = store if isinstance(store, Store) else Store.open(store)
+    key = _stats_key(split, split_seed)
+    saved = dict(store._group.attrs.get(STATS_ATTR) or {})
+    if saved.get("content_hash") == store.content_hash and key in saved.get("by_split", {}):
+        return saved["by_split"][key]
+    result = compute_stats(store, split, split_seed)
+    if save:
+        try:
+            _save_stats(store, key, result)
+        except (OSError, PbdataError):  # a read-only copy, or a writer holds the store: return them unsaved
+            pass
+    return result
+
+
+def _save_stats(store: Store, key: str, result: dict) -> None:
+    lock = Store._acquire(store.path)  # the writer lock: no generate or append runs meanwhile
+    try:
+        group = zarr.open_group(zarr.storage.LocalStore(store.path), mode="r+")
+        meta = group.attrs.get("pilebelief") or {}
+        saved = dict(group.attrs.get(STATS_ATTR) or {})
+        if saved.get("content_hash") != meta.get("content_hash"):
+            saved = {"content_hash": meta.get("content_hash"), "by_split": {}}
+        saved["by_split"] = dict(saved["by_split"], **{key: result})
+        group.attrs[STATS_ATTR] = saved
+    finally:
+        lock.close()
