@@ -318,6 +318,12 @@ def export(src: str | os.PathLike, out: str | os.PathLike, fmt: str, *, overwrit
     """
     if fmt not in EXPORT_FORMATS:
         raise OpsError(f"--format {fmt}: expected one of {', '.join(EXPORT_FORMATS)}")
+    if fmt == "parquet":
+        try:
+            import pyarrow  # noqa: F401  (optional: the export extra)
+        except ImportError:
+            raise OpsError("--format parquet needs pyarrow: pip install 'pilebelief[export]' (or pyarrow); "
+                           "--format npz needs nothing more") from None
     store = Store.open(src)
     out = Path(out)
     paths = [out, out.with_suffix(".crops.npz")] if fmt == "parquet" else [out]
