@@ -19,7 +19,7 @@ LAYERS = [
      "pbdata.schema"),
     ("pbdata.store", "pbdata.splits"),
     ("pbdata.generate", "pbdata.generators", "pbdata.loaders"),
-    ("pbdata.dataset",),
+    ("pbdata.dataset", "pbdata.torch"),
     ("pbdata.views", "pbdata.cli"),
     ("pbbench", "pbbench.errors", "pbbench.config", "pbbench.scales", "pbbench.stats", "pbbench.features",
      "pbbench.data"),

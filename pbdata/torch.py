@@ -1,0 +1,176 @@
+"""A ``torch.utils.data.Dataset`` over a store, safe in DataLoader worker processes.
+
+Only users who want torch import this module; no other pbdata module imports torch. Items and
+batches carry the keys, shapes and dtypes of ``pbdata.dataset.TransitionView.batch`` (module
+docstring there), as tensors made with ``torch.from_numpy``: float32 stays float32, ``transform``
+and ``hist_transform`` stay float64, bool stays bool, so a DataLoader batch equals
+``TransitionView.batch`` of the same rows bit for bit::
+
+    ds = TransitionDataset("data/tiles.zarr", window="recent", k=3)
+    loader = DataLoader(ds, batch_size=64, shuffle=True, num_workers=2)
+
+Worker safety. The dataset holds the store's path, not an open store, whenever it is pickled
+(``spawn`` / ``forkserver`` workers): ``__getstate__`` drops the open store and keeps the view's
+record numbers and history windows, so a worker reopens the store read-only and reads exactly the
+rows the main process planned. A ``fork`` worker inherits the parent's open store; the dataset
+notices the new process id and reopens it too, so no zarr object crosses a process boundary
+(zarr reads through an event-loop thread that a forked child does not have). The reopened store
+must have the content hash seen when the dataset was made, else the worker stops with a
+StoreError instead of mixing two versions of the data.
+
+Speed. ``__getitems__`` reads a whole batch with one ``TransitionView.batch`` call (one zarr
+read per field), which the DataLoader uses with automatic batching; ``__getitem__`` reads one
+record. ``measure`` times the loader in samples/s.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from pbdata import splits
+from pbdata.dataset import TransitionView
+from pbdata.errors import SchemaError, StoreError
+from pbdata.store import Store
+
+# A worker that delivers no batch for this long is treated as hung (DataLoader ``timeout``):
+# a smoke batch takes well under a second, a 64-record batch of a large store a few seconds.
+WORKER_TIMEOUT_S = 120.0
+
+
+class TransitionDataset(Dataset):
+    """Targets of a store with their causal history windows, one item per target record.
+
+    store: a store path (or an open Store, of which only the path is kept for workers).
+    records: candidate target record numbers (default: all; invalid records are dropped, as in
+    TransitionView). window: ``none | first | recent | all`` (pbdata.splits); k: history budget
+    (events per item, >= 1).
+
+    ``ds[i]`` is a dict of tensors with TransitionView's keys without the batch axis, e.g.
+    ``height_m (A, L)``, ``hist_deformation_m (K, A, L)``, ``record ()``.
+    """
+
+    def __init__(
+        self,
+        store: str | os.PathLike | Store,
+        records: Sequence[int] | np.ndarray | None = None,
+        window: str = "recent",
+        k: int = 3,
+    ):
+        if window not in splits.WINDOWS:
+            raise SchemaError(f"history window must be one of {', '.join(splits.WINDOWS)}, got {window!r}")
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise SchemaError(f"history budget k must be an integer >= 1, got {k!r}")
+        opened = store if isinstance(store, Store) else Store.open(store)
+        self.path = Path(opened.path)
+        self.content_hash = opened.content_hash
+        self.window, self.k = window, int(k)
+        self._view: TransitionView | None = TransitionView(opened, records=records, window=window, k=self.k)
+        self._pid = os.getpid()
+        # The view without its store: what a worker needs besides a store it opens itself.
+        self._plan = copy.copy(self._view)
+        self._plan.store = None
+
+    def __getstate__(self) -> dict:
+        state = dict(self.__dict__)
+        state["_view"] = None  # never pickle an open zarr store
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+
+    @property
+    def view(self) -> TransitionView:
+        """This process's TransitionView, reopening the store in a new (worker) process."""
+        if self._view is None or self._pid != os.getpid():
+            store = Store.open(self.path)
+            if store.content_hash != self.content_hash:
+                raise StoreError(
+                    f"{self.path}: content hash {store.content_hash[:16]} differs from "
+                    f"{self.content_hash[:16]} seen when the dataset was made (the store was rewritten); "
+                    "make a new TransitionDataset"
+                )
+            view = copy.copy(self._plan)
+            view.store = store
+            self._view, self._pid = view, os.getpid()
+        return self._view
+
+    @property
+    def records(self) -> np.ndarray:
+        """(T,) target record numbers, in item order."""
+        return self._plan.records
+
+    @property
+    def history(self) -> np.ndarray:
+        """(T, K) history record numbers of each item, chronological, -1 padded."""
+        return self._plan.history
+
+    def __len__(self) -> int:
+        return len(self._plan)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        n = len(self)
+        if not -n <= int(i) < n:
+            raise IndexError(f"item {i} out of range for a dataset of {n} items")
+        return {key: t[0] for key, t in self._read([int(i) % n]).items()}
+
+    def __getitems__(self, indices: Sequence[int]) -> list[dict[str, torch.Tensor]]:
+        """Items ``indices`` from one batched read; default_collate stacks them back bit for bit."""
+        batch = self._read(indices)
+        return [{key: t[j] for key, t in batch.items()} for j in range(len(indices))]
+
+    def batch(self, indices: Sequence[int] | np.ndarray) -> dict[str, torch.Tensor]:
+        """Items ``indices`` as one batch of tensors (B, ...), without a DataLoader."""
+        return self._read(indices)
+
+    def _read(self, indices) -> dict[str, torch.Tensor]:
+        rows = np.asarray(indices, dtype=np.int64)
+        return {key: torch.from_numpy(np.ascontiguousarray(a)) for key, a in self.view.batch(rows).items()}
+
+
+def measure(
+    store_path: str | os.PathLike,
+    seconds: float = 2.0,
+    workers: Sequence[int] = (0, 2),
+    batch_size: int = 64,
+    window: str = "recent",
+    k: int = 3,
+    multiprocessing_context: str | None = None,
+) -> dict[int, float]:
+    """Samples/s a shuffled DataLoader over ``store_path`` delivers, per worker count.
+
+    Each count gets one loader (persistent workers, start-up excluded: timing starts at the first
+    batch) iterated for ``seconds`` of wall clock over as many epochs as it takes. Returns
+    ``{num_workers: samples_per_s}``. multiprocessing_context: ``fork | spawn | forkserver``
+    (default: the platform's).
+    """
+    if seconds <= 0:
+        raise ValueError(f"seconds must be > 0, got {seconds}")
+    ds = TransitionDataset(store_path, window=window, k=k)
+    if len(ds) == 0:
+        raise StoreError(f"{store_path}: no valid records to load; generate data into the store first")
+    out: dict[int, float] = {}
+    for n in workers:
+        extra = {} if n == 0 else dict(persistent_workers=True, timeout=WORKER_TIMEOUT_S,
+                                       multiprocessing_context=multiprocessing_context)
+        loader = DataLoader(ds, batch_size=batch_size, shuffle=True, num_workers=n,
+                            generator=torch.Generator().manual_seed(0), **extra)
+        samples, t0 = 0, None
+        while t0 is None or time.perf_counter() - t0 < seconds:
+            for b in loader:
+                if t0 is None:  # the first batch pays for worker start-up and opening the store
+                    t0 = time.perf_counter()
+                    continue
+                samples += len(b["record"])
+                if time.perf_counter() - t0 >= seconds:
+                    break
+        out[int(n)] = samples / (time.perf_counter() - t0)
+        del loader  # stops persistent workers before the next count starts its own
+    return out
