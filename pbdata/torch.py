@@ -20,7 +20,12 @@ StoreError instead of mixing two versions of the data.
 
 Speed. ``__getitems__`` reads a whole batch with one ``TransitionView.batch`` call (one zarr
 read per field), which the DataLoader uses with automatic batching; ``__getitem__`` reads one
-record. ``measure`` times the loader in samples/s.
+record. A zarr read costs a fixed overhead per field and chunk (measured ~25 ms per field for a
+random 64-record batch of a 256-record store on a loaded 2-core CPU, almost all of it inside zarr),
+so ``in_memory=True`` reads each needed field whole once per process and serves batches from
+memory: the same bytes, for stores whose read fields fit in RAM once per worker (about 8 kB a
+record: a paper-scale panel takes ~10 MB, 100 k records ~0.8 GB). ``measure`` times the loader in
+samples/s.
 """
 
 from __future__ import annotations
@@ -51,7 +56,8 @@ class TransitionDataset(Dataset):
     store: a store path (or an open Store, of which only the path is kept for workers).
     records: candidate target record numbers (default: all; invalid records are dropped, as in
     TransitionView). window: ``none | first | recent | all`` (pbdata.splits); k: history budget
-    (events per item, >= 1).
+    (events per item, >= 1). in_memory: each process reads every field it serves whole on first
+    use and answers batches from memory (module docstring: Speed).
 
     ``ds[i]`` is a dict of tensors with TransitionView's keys without the batch axis, e.g.
     ``height_m (A, L)``, ``hist_deformation_m (K, A, L)``, ``record ()``.
@@ -63,6 +69,7 @@ class TransitionDataset(Dataset):
         records: Sequence[int] | np.ndarray | None = None,
         window: str = "recent",
         k: int = 3,
+        in_memory: bool = False,
     ):
         if window not in splits.WINDOWS:
             raise SchemaError(f"history window must be one of {', '.join(splits.WINDOWS)}, got {window!r}")
@@ -71,12 +78,15 @@ class TransitionDataset(Dataset):
         opened = store if isinstance(store, Store) else Store.open(store)
         self.path = Path(opened.path)
         self.content_hash = opened.content_hash
-        self.window, self.k = window, int(k)
-        self._view: TransitionView | None = TransitionView(opened, records=records, window=window, k=self.k)
-        self._pid = os.getpid()
+        self.window, self.k, self.in_memory = window, int(k), bool(in_memory)
+        view = TransitionView(opened, records=records, window=window, k=self.k)
         # The view without its store: what a worker needs besides a store it opens itself.
-        self._plan = copy.copy(self._view)
+        self._plan = copy.copy(view)
         self._plan.store = None
+        if self.in_memory:
+            view.store = _FieldCache(opened)
+        self._view: TransitionView | None = view
+        self._pid = os.getpid()
 
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
@@ -98,7 +108,7 @@ class TransitionDataset(Dataset):
                     "make a new TransitionDataset"
                 )
             view = copy.copy(self._plan)
-            view.store = store
+            view.store = _FieldCache(store) if self.in_memory else store
             self._view, self._pid = view, os.getpid()
         return self._view
 
@@ -135,6 +145,21 @@ class TransitionDataset(Dataset):
         return {key: torch.from_numpy(np.ascontiguousarray(a)) for key, a in self.view.batch(rows).items()}
 
 
+class _FieldCache:
+    """The part of Store that TransitionView.batch reads (``read``), served from whole fields
+    read once: ``read(name, rows)`` equals ``store.read(name, rows)`` element for element."""
+
+    def __init__(self, store: Store):
+        self.store = store
+        self.path = store.path
+        self._fields: dict[str, np.ndarray] = {}
+
+    def read(self, name: str, sel=slice(None)) -> np.ndarray:
+        if name not in self._fields:
+            self._fields[name] = self.store.read(name)  # (N, ...) every committed record
+        return self._fields[name][sel]
+
+
 def measure(
     store_path: str | os.PathLike,
     seconds: float = 2.0,
@@ -143,17 +168,18 @@ def measure(
     window: str = "recent",
     k: int = 3,
     multiprocessing_context: str | None = None,
+    in_memory: bool = False,
 ) -> dict[int, float]:
     """Samples/s a shuffled DataLoader over ``store_path`` delivers, per worker count.
 
     Each count gets one loader (persistent workers, start-up excluded: timing starts at the first
     batch) iterated for ``seconds`` of wall clock over as many epochs as it takes. Returns
     ``{num_workers: samples_per_s}``. multiprocessing_context: ``fork | spawn | forkserver``
-    (default: the platform's).
+    (default: the platform's); in_memory: see TransitionDataset.
     """
     if seconds <= 0:
         raise ValueError(f"seconds must be > 0, got {seconds}")
-    ds = TransitionDataset(store_path, window=window, k=k)
+    ds = TransitionDataset(store_path, window=window, k=k, in_memory=in_memory)
     if len(ds) == 0:
         raise StoreError(f"{store_path}: no valid records to load; generate data into the store first")
     out: dict[int, float] = {}

@@ -43,10 +43,12 @@ def assert_bitwise_equal(got: dict, want: dict) -> None:
         assert t.numpy().tobytes() == np.ascontiguousarray(a).tobytes(), key
 
 
-@pytest.mark.parametrize("window,k", [("recent", 3), ("first", 2), ("all", 5), ("none", 1)])
-def test_loader_batches_equal_the_view_in_the_main_process(store, window, k):
-    """With num_workers=0 and a shuffled order, each batch equals TransitionView.batch of its rows."""
-    ds = TransitionDataset(store.path, window=window, k=k)
+@pytest.mark.parametrize("window,k,in_memory", [("recent", 3, False), ("first", 2, True), ("all", 5, False),
+                                                ("none", 1, True), ("recent", 3, True)])
+def test_loader_batches_equal_the_view_in_the_main_process(store, window, k, in_memory):
+    """With num_workers=0 and a shuffled order, each batch equals TransitionView.batch of its rows,
+    read from zarr or from fields held in memory."""
+    ds = TransitionDataset(store.path, window=window, k=k, in_memory=in_memory)
     view = TransitionView(store, window=window, k=k)
     np.testing.assert_array_equal(ds.history, view.history)
     order = np.random.default_rng(3).permutation(len(ds))
@@ -81,10 +83,15 @@ def test_pickling_drops_the_open_store_and_the_copy_reopens_it(store, monkeypatc
 
     monkeypatch.setattr(Store, "__reduce_ex__", refuse)
     copy = pickle.loads(pickle.dumps(ds))
+    in_memory = TransitionDataset(store.path, in_memory=True)
+    in_memory[0]  # its fields are now held in memory: they stay behind too
+    memory_copy = pickle.loads(pickle.dumps(in_memory))
     monkeypatch.undo()
-    assert copy._view is None
+    assert copy._view is None and memory_copy._view is None
     assert_bitwise_equal(copy[7], ds[7])
+    assert_bitwise_equal(memory_copy[7], ds[7])
     assert copy._view.store is not ds._view.store
+    assert len(pickle.dumps(in_memory)) < len(pickle.dumps(ds)) + 1000
 
 
 def test_a_forked_process_reopens_the_store(store, monkeypatch):
@@ -124,10 +131,11 @@ LOADER_SCRIPT = textwrap.dedent("""
     from pbdata.store import Store
     from pbdata.torch import TransitionDataset
 
-    path, context, window, k, epochs = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5])
+    path, context, window = sys.argv[1], sys.argv[2], sys.argv[3]
+    k, epochs, in_memory = int(sys.argv[4]), int(sys.argv[5]), sys.argv[6] == "1"
     store = Store.open(path)
     view = TransitionView(store, window=window, k=k)
-    ds = TransitionDataset(store, window=window, k=k)
+    ds = TransitionDataset(store, window=window, k=k, in_memory=in_memory)
     view.batch(np.arange(len(view)))  # the main process has read the store: zarr's IO thread runs
     ds[0]  # and the dataset holds an open store that fork workers inherit
     assert any(t.name == "zarr_io" for t in threading.enumerate()), "zarr's IO thread is not running"
@@ -150,15 +158,17 @@ LOADER_SCRIPT = textwrap.dedent("""
 """)
 
 
-@pytest.mark.parametrize("context,window,k,epochs", [("fork", "recent", 3, 2), ("spawn", "all", 4, 1)])
-def test_two_workers_match_the_view_after_the_main_process_read_the_store(store, context, window, k, epochs):
-    """num_workers=2 under fork (after the main process read the store) and spawn: every batch equals
-    TransitionView.batch bit for bit; run in a subprocess under a wall-clock limit and a DataLoader
-    timeout, so a deadlock fails instead of hanging."""
+@pytest.mark.parametrize("context,window,k,epochs,in_memory",
+                         [("fork", "recent", 3, 2, False), ("spawn", "all", 4, 1, True)])
+def test_two_workers_match_the_view_after_the_main_process_read_the_store(store, context, window, k, epochs,
+                                                                          in_memory):
+    """num_workers=2 under fork (after the main process read the store) and spawn (pickled, fields held
+    in memory): every batch equals TransitionView.batch bit for bit; run in a subprocess under a
+    wall-clock limit and a DataLoader timeout, so a deadlock fails instead of hanging."""
     env = os.environ | {"PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     try:
         r = subprocess.run([sys.executable, "-c", LOADER_SCRIPT, str(store.path), context, window,
-                            str(k), str(epochs)],
+                            str(k), str(epochs), str(int(in_memory))],
                            capture_output=True, text=True, env=env, timeout=HANG_LIMIT_S)
     except subprocess.TimeoutExpired:
         pytest.fail(f"DataLoader with {context} workers hung: no result within {HANG_LIMIT_S} s")
