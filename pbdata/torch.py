@@ -7,7 +7,9 @@ and ``hist_transform`` stay float64, bool stays bool, so a DataLoader batch equa
 ``TransitionView.batch`` of the same rows bit for bit::
 
     ds = TransitionDataset("data/tiles.zarr", window="recent", k=3)
-    loader = DataLoader(ds, batch_size=64, shuffle=True, num_workers=2)
+    loader = DataLoader(ds, batch_size=64, shuffle=True, num_workers=2, collate_fn=collate)
+
+(default_collate gives the same batches; ``collate`` skips splitting each batch into items.)
 
 Worker safety. The dataset holds the store's path, not an open store, whenever it is pickled
 (``spawn`` / ``forkserver`` workers): ``__getstate__`` drops the open store and keeps the view's
@@ -33,12 +35,12 @@ from __future__ import annotations
 import copy
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, default_collate, get_worker_info
 
 from pbdata import splits
 from pbdata.dataset import TransitionView
@@ -131,10 +133,10 @@ class TransitionDataset(Dataset):
             raise IndexError(f"item {i} out of range for a dataset of {n} items")
         return {key: t[0] for key, t in self._read([int(i) % n]).items()}
 
-    def __getitems__(self, indices: Sequence[int]) -> list[dict[str, torch.Tensor]]:
-        """Items ``indices`` from one batched read; default_collate stacks them back bit for bit."""
-        batch = self._read(indices)
-        return [{key: t[j] for key, t in batch.items()} for j in range(len(indices))]
+    def __getitems__(self, indices: Sequence[int]) -> Sequence[dict[str, torch.Tensor]]:
+        """Items ``indices`` from one batched read; default_collate stacks them back bit for bit,
+        ``collate`` hands the batch on without splitting it."""
+        return _Items(self._read(indices))
 
     def batch(self, indices: Sequence[int] | np.ndarray) -> dict[str, torch.Tensor]:
         """Items ``indices`` as one batch of tensors (B, ...), without a DataLoader."""
@@ -143,6 +145,33 @@ class TransitionDataset(Dataset):
     def _read(self, indices) -> dict[str, torch.Tensor]:
         rows = np.asarray(indices, dtype=np.int64)
         return {key: torch.from_numpy(np.ascontiguousarray(a)) for key, a in self.view.batch(rows).items()}
+
+
+class _Items(Sequence):
+    """Items of one batched read: a sequence of per-item dicts (views of the batch, made on first
+    access) that keeps the batch itself for ``collate``."""
+
+    def __init__(self, batch: Mapping[str, torch.Tensor]):
+        self.batch = dict(batch)
+        self._rows: list[dict[str, torch.Tensor]] | None = None
+
+    def __len__(self) -> int:
+        return len(next(iter(self.batch.values())))
+
+    def __getitem__(self, j):
+        if self._rows is None:
+            self._rows = [{key: t[i] for key, t in self.batch.items()} for i in range(len(self))]
+        return self._rows[j]
+
+
+def collate(items: Sequence[Mapping[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
+    """DataLoader ``collate_fn``: in the main process (num_workers=0) the batch ``__getitems__`` read,
+    as is, without splitting it into items and stacking them back; else default_collate (which, in a
+    worker, stacks straight into the shared memory the batch travels in). Equal to default_collate
+    bit for bit."""
+    if isinstance(items, _Items) and get_worker_info() is None:
+        return items.batch
+    return default_collate(items)
 
 
 class _FieldCache:
@@ -169,13 +198,15 @@ def measure(
     k: int = 3,
     multiprocessing_context: str | None = None,
     in_memory: bool = False,
+    collate_fn=collate,
 ) -> dict[int, float]:
     """Samples/s a shuffled DataLoader over ``store_path`` delivers, per worker count.
 
     Each count gets one loader (persistent workers, start-up excluded: timing starts at the first
     batch) iterated for ``seconds`` of wall clock over as many epochs as it takes. Returns
     ``{num_workers: samples_per_s}``. multiprocessing_context: ``fork | spawn | forkserver``
-    (default: the platform's); in_memory: see TransitionDataset.
+    (default: the platform's); in_memory: see TransitionDataset; collate_fn: ``collate`` or
+    default_collate (None).
     """
     if seconds <= 0:
         raise ValueError(f"seconds must be > 0, got {seconds}")
@@ -187,7 +218,7 @@ def measure(
         extra = {} if n == 0 else dict(persistent_workers=True, timeout=WORKER_TIMEOUT_S,
                                        multiprocessing_context=multiprocessing_context)
         loader = DataLoader(ds, batch_size=batch_size, shuffle=True, num_workers=n,
-                            generator=torch.Generator().manual_seed(0), **extra)
+                            collate_fn=collate_fn, generator=torch.Generator().manual_seed(0), **extra)
         samples, t0 = 0, None
         while t0 is None or time.perf_counter() - t0 < seconds:
             for b in loader:

@@ -20,7 +20,7 @@ from torch.utils.data import DataLoader  # noqa: E402
 from pbdata.dataset import TransitionView  # noqa: E402
 from pbdata.errors import SchemaError, StoreError  # noqa: E402
 from pbdata.store import Store  # noqa: E402
-from pbdata.torch import TransitionDataset, measure  # noqa: E402
+from pbdata.torch import TransitionDataset, collate, measure  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[2]
 # Wall-clock limit of a loader run in a subprocess: a deadlocked worker or main process fails the
@@ -43,16 +43,17 @@ def assert_bitwise_equal(got: dict, want: dict) -> None:
         assert t.numpy().tobytes() == np.ascontiguousarray(a).tobytes(), key
 
 
-@pytest.mark.parametrize("window,k,in_memory", [("recent", 3, False), ("first", 2, True), ("all", 5, False),
-                                                ("none", 1, True), ("recent", 3, True)])
-def test_loader_batches_equal_the_view_in_the_main_process(store, window, k, in_memory):
+@pytest.mark.parametrize("window,k,in_memory,collate_fn", [("recent", 3, False, None), ("first", 2, True, collate),
+                                                           ("all", 5, False, collate), ("none", 1, True, None),
+                                                           ("recent", 3, True, collate)])
+def test_loader_batches_equal_the_view_in_the_main_process(store, window, k, in_memory, collate_fn):
     """With num_workers=0 and a shuffled order, each batch equals TransitionView.batch of its rows,
-    read from zarr or from fields held in memory."""
+    read from zarr or from fields held in memory, with default_collate or pbdata.torch.collate."""
     ds = TransitionDataset(store.path, window=window, k=k, in_memory=in_memory)
     view = TransitionView(store, window=window, k=k)
     np.testing.assert_array_equal(ds.history, view.history)
     order = np.random.default_rng(3).permutation(len(ds))
-    loader = DataLoader(ds, batch_size=16, sampler=order.tolist())
+    loader = DataLoader(ds, batch_size=16, sampler=order.tolist(), collate_fn=collate_fn)
     n = 0
     for i, b in enumerate(loader):
         assert_bitwise_equal(b, view.batch(order[16 * i:16 * (i + 1)]))
@@ -71,6 +72,8 @@ def test_one_item_is_a_batch_row_and_records_select_targets(store):
     assert_bitwise_equal(ds[-1], {k: v[0] for k, v in view.batch([len(view) - 1]).items()})
     with pytest.raises(IndexError):
         ds[len(ds)]
+    items = [ds[i] for i in (4, 9)]  # a plain list of items (no batched read) goes to default_collate
+    assert_bitwise_equal(collate(items), view.batch([4, 9]))
 
 
 def test_pickling_drops_the_open_store_and_the_copy_reopens_it(store, monkeypatch):
@@ -129,7 +132,7 @@ LOADER_SCRIPT = textwrap.dedent("""
     from torch.utils.data import DataLoader
     from pbdata.dataset import TransitionView
     from pbdata.store import Store
-    from pbdata.torch import TransitionDataset
+    from pbdata.torch import TransitionDataset, collate
 
     path, context, window = sys.argv[1], sys.argv[2], sys.argv[3]
     k, epochs, in_memory = int(sys.argv[4]), int(sys.argv[5]), sys.argv[6] == "1"
@@ -141,8 +144,9 @@ LOADER_SCRIPT = textwrap.dedent("""
     assert any(t.name == "zarr_io" for t in threading.enumerate()), "zarr's IO thread is not running"
     for epoch in range(epochs):  # workers start anew each epoch: a round of forks (or spawns) each
         order = np.random.default_rng(epoch).permutation(len(ds))
+        collate_fn = collate if (epoch + in_memory) % 2 else None  # fork: default, then ours; spawn: ours
         loader = DataLoader(ds, batch_size=16, sampler=order.tolist(), num_workers=2,
-                            multiprocessing_context=context, timeout=60)
+                            multiprocessing_context=context, timeout=60, collate_fn=collate_fn)
         seen = 0
         for i, b in enumerate(loader):
             want = view.batch(order[16 * i:16 * (i + 1)])
@@ -178,7 +182,7 @@ def test_two_workers_match_the_view_after_the_main_process_read_the_store(store,
 
 def test_measure_reports_samples_per_second_per_worker_count(store):
     """measure() gives a positive samples/s for 0 and 2 workers."""
-    rates = measure(store.path, seconds=0.3, workers=(0, 2), batch_size=16)
+    rates = measure(store.path, seconds=0.3, workers=(0, 2), batch_size=16, in_memory=True)
     assert set(rates) == {0, 2} and all(r > 0 for r in rates.values())
 
 
