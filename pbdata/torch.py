@@ -95,9 +95,6 @@ class TransitionDataset(Dataset):
         state["_view"] = None  # never pickle an open zarr store
         return state
 
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-
     @property
     def view(self) -> TransitionView:
         """This process's TransitionView, reopening the store in a new (worker) process."""
