@@ -30,17 +30,24 @@ as zarr's guidance on sharding requires, because a partial shard write rewrites 
 
 The content hash is sha256 over the schema version and the per-episode digests, so it covers
 all data (not timestamps or config) and is independent of how episodes were batched.
+
+Sources. ``Store.open`` reads a directory, a ``.zip`` of one (zarr's ZipStore; ``zip_store``
+writes one) or an fsspec URL (``memory://``, ``file://``, ``s3://`` ... through zarr's
+FsspecStore); zips and URLs are read-only, and every presence check is a store-level key check so
+all three read alike. Writers write directories only. The writer lock is a ``filelock`` lock file
+(``fcntl`` does not exist on Windows, where even reading failed to import).
 """
 
 from __future__ import annotations
 
-import fcntl
+import asyncio
 import hashlib
 import json
 import os
 import shutil
 import subprocess
 import uuid
+import zipfile
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -48,7 +55,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import zarr
+from filelock import FileLock, Timeout
 from zarr.codecs import ZstdCodec
+from zarr.core.buffer import default_buffer_prototype
+from zarr.core.sync import sync
 
 from pbdata import __version__, environment
 from pbdata.errors import SchemaError, StoreError
@@ -123,8 +133,9 @@ def episode_digest(data: Mapping[str, np.ndarray], hidden: Mapping[str, np.ndarr
     return h.digest()
 
 
-def content_hash(digests: Iterable[bytes]) -> str:
-    h = hashlib.sha256(f"{FORMAT}/{SCHEMA_VERSION}".encode())
+def content_hash(digests: Iterable[bytes], schema_version: str = SCHEMA_VERSION) -> str:
+    """sha256 over the format, the schema version and the (E, 32) per-episode digests."""
+    h = hashlib.sha256(f"{FORMAT}/{schema_version}".encode())
     for d in digests:
         h.update(bytes(d))
     return h.hexdigest()
@@ -136,6 +147,112 @@ def _plain(a) -> np.ndarray:
     return a.astype(object) if a.dtype.kind in "TU" else a
 
 
+def is_url(path: str | os.PathLike) -> bool:
+    """True for an fsspec URL ("memory://s.zarr", "file:///data/s.zarr", "zip::..."), not a path."""
+    return isinstance(path, str) and ("://" in path or "::" in path)
+
+
+def _read_only_refusal(path: str | os.PathLike) -> str | None:
+    """The one-line error for a write to a zip or URL store, or None for a directory path."""
+    if is_url(path) or Path(path).suffix.lower() == ".zip":
+        return (f"{path}: zip and URL stores are read-only; write to a directory (--out DIR.zarr), then pack it "
+                f"with `python -c \"from pbdata.store import zip_store; zip_store('DIR.zarr', 'DIR.zip')\"` "
+                "or upload the directory")
+    return None
+
+
+def open_source(path: str | os.PathLike) -> tuple[Path | str, zarr.abc.store.Store]:
+    """(location, read-only zarr store) of a directory, a .zip file or an fsspec URL; raise
+    StoreError when it is missing, not a zarr v3 store, or the URL's filesystem cannot open."""
+    if is_url(path):
+        loc: Path | str = path
+        try:
+            zstore = zarr.storage.FsspecStore.from_url(path, read_only=True)
+        except Exception as e:  # fsspec raises ImportError, ValueError, OSError ... by protocol
+            raise StoreError(f"{path}: cannot open this URL ({type(e).__name__}: {e}); install the fsspec "
+                             "filesystem for its protocol or pass a directory or .zip") from None
+    else:
+        loc = Path(path)
+        if not loc.exists():
+            raise StoreError(f"{loc}: no such store; create it with `pbdata generate ... --out {loc}`")
+        if loc.is_file():
+            if not zipfile.is_zipfile(loc):
+                raise StoreError(f"{loc}: a file but not a zip; pass a store directory, a .zip of one or an fsspec URL")
+            zstore = sync(zarr.storage.ZipStore.open(loc, mode="r"))  # opened: key checks come before zarr's
+        else:
+            zstore = zarr.storage.LocalStore(loc, read_only=True)
+    if not _has_key(zstore, "zarr.json"):
+        root = " at its root (zip from inside the store: `cd STORE && zip -r -0 ../STORE.zip .`)" if (
+            isinstance(zstore, zarr.storage.ZipStore)) else ""
+        raise StoreError(f"{loc}: not a zarr v3 store (no zarr.json{root}); pass a pbdata store path")
+    return loc, zstore
+
+
+def _has_key(zstore: zarr.abc.store.Store, key: str) -> bool:
+    try:
+        return bool(sync(zstore.exists(key)))
+    except OSError:  # a URL store that cannot be reached reads as absent
+        return False
+
+
+def _missing_keys(zstore: zarr.abc.store.Store, items: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
+    """The (name, key) items whose key ``zstore`` lacks, in order; every check runs concurrently."""
+    if isinstance(zstore, zarr.storage.LocalStore):
+        # What LocalStore.exists does, without its thread hop per key (10x faster: 2,450 shards of a
+        # 100k-record store take 0.07 s, not 0.7 s).
+        root = Path(zstore.root)
+        return [item for item in items if not (root / item[1]).is_file()]
+
+    async def check() -> list[bool]:
+        return await asyncio.gather(*(zstore.exists(k) for _, k in items))
+
+    return [item for item, ok in zip(items, sync(check()), strict=True) if not ok]
+
+
+def copy_keys(zstore: zarr.abc.store.Store, dst: Path) -> None:
+    """Copy every key of ``zstore`` (any source) into a new directory ``dst``, byte for byte and one
+    key at a time (peak memory: one shard), leaving out lock and temporary files."""
+
+    async def copy() -> None:
+        out = await zarr.storage.LocalStore.open(dst)
+        proto = default_buffer_prototype()
+        async for key in zstore.list():
+            if key.rsplit("/", 1)[-1] == _LOCK or key.endswith((".partial", ".tmp")):
+                continue
+            await out.set(key, await zstore.get(key, proto))
+
+    dst.mkdir(parents=True)
+    sync(copy())
+
+
+def zip_store(src: str | os.PathLike, dst: str | os.PathLike, compression: int = zipfile.ZIP_STORED) -> Path:
+    """Pack the directory store ``src`` into the zip file ``dst`` (readable by ``Store.open``).
+
+    Entries are stored uncompressed by default (shards are zstd-compressed already; zarr's ZipStore
+    also reads ``zipfile.ZIP_DEFLATED``); the lock and temporary files are left out. Equivalent to
+    ``cd SRC && zip -r -0 DST . -x .writer.lock``. Written to a temporary name, then renamed.
+    """
+    src, dst = Path(src), Path(dst)
+    store = Store.open(src)
+    if not src.is_dir():
+        raise StoreError(f"{src}: zip_store packs a directory store; this is a zip or URL already")
+    if dst.exists():
+        raise StoreError(f"{dst}: already exists; remove it or choose another zip path")
+    _check_writable(dst)
+    tmp = dst.with_name(f".{dst.name}.{uuid.uuid4().hex[:8]}.partial")
+    try:
+        with zipfile.ZipFile(tmp, "w", compression=compression, allowZip64=True) as z:
+            for p in sorted(src.rglob("*")):
+                if p.is_file() and p.name != _LOCK and p.suffix not in (".partial", ".tmp"):
+                    z.write(p, p.relative_to(src).as_posix())
+        os.rename(tmp, dst)
+    finally:
+        tmp.unlink(missing_ok=True)
+    if Store.open(dst).content_hash != store.content_hash:  # cheap: reads zarr.json only
+        raise StoreError(f"{dst}: the zip does not read back as {src}; remove it and retry")
+    return dst
+
+
 def _is_store(path: Path) -> bool:
     meta = path / "zarr.json"
     if not meta.is_file():
@@ -145,6 +262,19 @@ def _is_store(path: Path) -> bool:
     except (OSError, ValueError):
         return False
     return FORMAT == doc.get("attributes", {}).get("pilebelief", {}).get("format")
+
+
+def _version_fix(path: Path | str, version: Any) -> str:
+    """How to read a store of another schema version: migrate an older one, upgrade pbdata for a newer one."""
+    def key(v: Any) -> tuple[int, ...] | None:
+        try:
+            return tuple(int(x) for x in str(v).split("."))
+        except ValueError:
+            return None
+    have, ours = key(version), key(SCHEMA_VERSION)
+    if have is not None and have < ours:
+        return f"upgrade it with `pbdata migrate {path} --out NEW.zarr`"
+    return "it was written by another pbdata release: read it with that release (or a newer pbdata)"
 
 
 def _check_writable(path: Path) -> None:
@@ -163,8 +293,9 @@ def _check_writable(path: Path) -> None:
 class Store:
     """A transition store. ``Store.open`` reads; ``Store.create`` returns a writer."""
 
-    def __init__(self, path: Path, group: zarr.Group, meta: dict, writable: bool, lock=None):
-        self.path = path
+    def __init__(self, path: Path | str, group: zarr.Group, meta: dict, writable: bool, lock=None, zstore=None):
+        self.path = path  # a Path for directories and zips, the URL string for fsspec stores
+        self._zstore = zstore if zstore is not None else group.store
         self._group = group
         self.meta = meta
         self.writable = writable
@@ -175,28 +306,31 @@ class Store:
     # ------------------------------------------------------------------ opening
     @classmethod
     def open(cls, path: str | os.PathLike) -> Store:
-        """Open a committed store read-only; raise StoreError naming what is wrong."""
-        path = Path(path)
-        if not path.exists():
-            raise StoreError(f"{path}: no such store; create it with `pbdata generate ... --out {path}`")
-        if not (path / "zarr.json").is_file():
-            raise StoreError(f"{path}: not a zarr v3 store (no zarr.json); pass a pbdata store path")
-        try:
-            group = zarr.open_group(zarr.storage.LocalStore(path, read_only=True), mode="r")
-        except Exception as e:  # zarr raises several types for bad metadata
-            raise StoreError(f"{path}: unreadable zarr metadata ({type(e).__name__}); regenerate the store") from e
+        """Open a committed store read-only; raise StoreError naming what is wrong.
+
+        path: a store directory, a ``.zip`` of one, or an fsspec URL (``memory://s.zarr``,
+        ``file:///data/s.zarr``, ``s3://bucket/s.zarr`` with s3fs installed)."""
+        path, group = cls._open_group(path)
         meta = dict(group.attrs.get("pilebelief") or {})
-        if meta.get("format") != FORMAT:
-            raise StoreError(f"{path}: a zarr store but not a pbdata store (no pilebelief attributes)")
         version = meta.get("schema_version")
         if version != SCHEMA_VERSION:
-            raise StoreError(
-                f"{path}: schema version {version}, this pbdata reads {SCHEMA_VERSION}; "
-                "regenerate the store with this version (or use the pbdata release that wrote it)"
-            )
+            raise StoreError(f"{path}: schema version {version}, this pbdata reads {SCHEMA_VERSION}; "
+                             + _version_fix(path, version))
         store = cls(path, group, meta, writable=False)
         store._check_structure()
         return store
+
+    @staticmethod
+    def _open_group(path: str | os.PathLike) -> tuple[Path | str, zarr.Group]:
+        """(location, root group) of a pbdata store of any schema version, read-only."""
+        path, zstore = open_source(path)
+        try:
+            group = zarr.open_group(zstore, mode="r")
+        except Exception as e:  # zarr raises several types for bad metadata
+            raise StoreError(f"{path}: unreadable zarr metadata ({type(e).__name__}); regenerate the store") from e
+        if (group.attrs.get("pilebelief") or {}).get("format") != FORMAT:
+            raise StoreError(f"{path}: a zarr store but not a pbdata store (no pilebelief attributes)")
+        return path, group
 
     def _array(self, key: str) -> zarr.Array:
         if key not in self._arrays:
@@ -216,16 +350,23 @@ class Store:
         expected = {f"records/{name}": self._spec(name) for name in self.meta["fields"]}
         for name, (dtype, shape) in self.meta["hidden_fields"].items():
             expected[f"hidden/{name}"] = (np.dtype(dtype), tuple(shape))
-        for key, (dtype, shape) in expected.items():
-            self._check_array(key, dtype, shape, n)
-        self._check_array("episodes/start", np.dtype("int64"), (), e)
-        self._check_array("episodes/digest", np.dtype("uint8"), (32,), e)
+        chunks = [c for key, (dtype, shape) in expected.items() for c in self._check_array(key, dtype, shape, n)]
+        chunks += self._check_array("episodes/start", np.dtype("int64"), (), e)
+        chunks += self._check_array("episodes/digest", np.dtype("uint8"), (32,), e)
+        # Key checks (directories, zips and URLs alike), all at once: one by one they cost a
+        # round trip each (0.1-1 ms locally, far more on a remote URL).
+        for key, chunk in _missing_keys(self._zstore, chunks):
+            raise StoreError(
+                f"{self.path}: array '{key}' is missing chunk file {chunk}; "
+                "the store is damaged, regenerate it (or `pbdata generate ... --resume` from a good copy)"
+            )
 
     def _spec(self, name: str) -> tuple[np.dtype, tuple[int, ...]]:
         f = FIELD_BY_NAME[name]
         return f.np_dtype, f.shape
 
-    def _check_array(self, key: str, dtype: np.dtype, shape: tuple[int, ...], n: int) -> None:
+    def _check_array(self, key: str, dtype: np.dtype, shape: tuple[int, ...], n: int) -> list[tuple[str, str]]:
+        """Check the array's dtype and shape; return [(key, shard key)] that must exist for n records."""
         a = self._array(key)
         have_dtype = np.dtype(object) if a.dtype.kind in "OUT" else a.dtype
         if have_dtype != dtype:
@@ -240,14 +381,8 @@ class Store:
                 f"{self.path}: array '{key}' holds {a.shape[0]} records but {n} are committed; "
                 "the store is truncated, regenerate it"
             )
-        for shard in range(-(-n // RECORD_SHARD)):
-            chunk = self.path / key / "c" / str(shard) / "/".join(["0"] * len(shape))
-            chunk = Path(str(chunk).rstrip("/"))
-            if not chunk.is_file():
-                raise StoreError(
-                    f"{self.path}: array '{key}' is missing chunk file {chunk.relative_to(self.path)}; "
-                    "the store is damaged, regenerate it (or `pbdata generate ... --resume` from a good copy)"
-                )
+        return [(key, f"{key}/{a.metadata.encode_chunk_key((shard,) + (0,) * len(shape))}")
+                for shard in range(-(-n // RECORD_SHARD))]
 
     # ----------------------------------------------------------------- creating
     @classmethod
@@ -275,6 +410,8 @@ class Store:
         """
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+        if (refusal := _read_only_refusal(path)) is not None:
+            raise StoreError(refusal)
         path = Path(path)
         _check_writable(path)
         grid = grid or CropGrid()
@@ -307,18 +444,18 @@ class Store:
                 return cls._resume(path, meta)
             lock = cls._acquire(path)
             shutil.rmtree(path)
-            lock.close()
+            lock.release()
         return cls._fresh(path, meta)
 
     @staticmethod
-    def _acquire(path: Path):
-        f = open(path / _LOCK, "a+")
+    def _acquire(path: Path) -> FileLock:
+        # timeout 0: a second writer fails at once; not thread-local, as the fcntl lock it replaces.
+        lock = FileLock(path / _LOCK, timeout=0, thread_local=False)
         try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            f.close()
+            lock.acquire()
+        except Timeout:
             raise StoreError(f"{path}: another process is writing this store; wait for it or stop it") from None
-        return f
+        return lock
 
     @classmethod
     def _fresh(cls, path: Path, meta: dict) -> Store:
@@ -356,11 +493,11 @@ class Store:
         try:
             old = cls.open(path)
         except StoreError:
-            lock.close()
+            lock.release()
             raise
         for key in ("generator", "config", "fields", "hidden_fields", "grid"):
             if _canonical(old.meta[key]) != _canonical(meta[key]):
-                lock.close()
+                lock.release()
                 raise StoreError(
                     f"{path}: was made with a different {key}; rerun with the original flags, "
                     "or pass --overwrite to replace it"
@@ -390,8 +527,10 @@ class Store:
 
     def close(self) -> None:
         if self._lock is not None:
-            self._lock.close()
+            self._lock.release()
             self._lock = None
+        if isinstance(self._zstore, zarr.storage.ZipStore):
+            self._zstore.close()
         self.writable = False
 
     def __enter__(self) -> Store:
