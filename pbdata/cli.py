@@ -21,6 +21,7 @@ from pbdata.loaders.scans.grid import GridConfig
 from pbdata.loaders.scans.icp import IcpConfig
 from pbdata.loaders.scans.importer import ImportConfig
 from pbdata.loaders.scans.render import ScannerConfig, render_worlds
+from pbdata.migrate import migrate as migrate_store
 from pbdata.scale import Scale
 from pbdata.store import Store
 from pbdata.views import ViewError, record_episode
@@ -73,6 +74,7 @@ def _parser() -> argparse.ArgumentParser:
     mpm.add_argument("--time-budget", type=_positive_float, default=None, metavar="SECONDS",
                      help="stop cleanly at a scoop checkpoint before this many seconds have passed; --resume continues")
     _scan_parsers(sub)
+    _migrate_parser(sub)
     return p
 
 
@@ -266,6 +268,8 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     if args.command in ("import-scans", "render-scans"):
         return _run_scans(args)
+    if args.command == "migrate":
+        return _run_migrate(args)
     raise AssertionError(args.command)  # argparse rejects unknown commands
 
 
@@ -302,6 +306,30 @@ def _run_scans(args: argparse.Namespace) -> int:
     store = scans.import_scans(args.scans_dir, args.out, cfg, mode=mode, progress=not args.no_progress,
                                workers=args.workers)
     print(scans.summary(store))
+    return 0
+
+
+def _migrate_parser(sub) -> None:
+    """`migrate` (pbdata.migrate, docs/schema.md#versions-and-migration)."""
+    mig = sub.add_parser(
+        "migrate", help="copy a store of an older schema version, upgraded, into a new store",
+        description="Upgrade STORE (a directory, .zip or fsspec URL) to this pbdata's schema version as the new "
+                    "directory store --out; STORE is never modified. A store already at this version is copied "
+                    "unchanged (same content hash).",
+        epilog="exit status: 0 written; 2 bad input (unknown version, --out exists or is a zip/URL), nothing written.")
+    mig.add_argument("store", help="path or URL of a pbdata store")
+    mig.add_argument("--out", required=True, help="directory of the new store (must not exist)")
+
+
+def _run_migrate(args: argparse.Namespace) -> int:
+    try:
+        store, versions = migrate_store(args.store, args.out)
+    except PbdataError as e:  # bad input of a data-editing command: exit 2, as a bad flag
+        print(f"pbdata: error: {e}", file=sys.stderr)
+        return 2
+    how = (f"already schema version {versions[0]}, copied unchanged" if len(versions) == 1
+           else f"migrated {' -> '.join(versions)}")
+    print(f"{args.out}: {how}; {store.n_records} records, hash {store.content_hash[:16]}")
     return 0
 
 

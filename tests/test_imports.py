@@ -17,7 +17,7 @@ PACKAGES = ("pbdata", "pbbench", "baselines")
 LAYERS = [
     ("pbdata", "pbdata.errors", "pbdata.config", "pbdata.scale", "pbdata.environment", "pbdata.utility",
      "pbdata.schema"),
-    ("pbdata.store", "pbdata.splits"),
+    ("pbdata.store", "pbdata.splits", "pbdata.migrate"),
     ("pbdata.generate", "pbdata.generators", "pbdata.loaders"),
     ("pbdata.dataset",),
     ("pbdata.views", "pbdata.cli"),
