@@ -10,16 +10,16 @@ from pathlib import Path
 
 import pbbench
 from pbbench import runner, tables
-from pbbench.context import check_device
+from pbbench.context import RunContext, check_device
 from pbbench.errors import PbbenchError, RunError
-from pbbench.train import measure_train_speed
+from pbbench.train import measure_data_speed, measure_train_speed
 from pbdata.errors import PbdataError
 from pbdata.generators import mpm
 from pbdata.generators.minislope import perf as minislope_perf
 from pbdata.loaders.scans import perf as scans_perf
 from pbdata.scale import Scale
 
-PERF_TARGETS = ("minislope", "train", "mpm", "scans")
+PERF_TARGETS = ("minislope", "train", "data", "mpm", "scans")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -119,6 +119,8 @@ def _perf(args: argparse.Namespace) -> int:
         result = mpm.measure(args.mpm_scale or Scale.SMOKE, scoops=args.scoops or 1, scenes=args.scenes or 1)
     elif args.target == "scans":
         result = scans_perf.measure(seconds=args.seconds)
+    elif args.target == "data":  # the smoke tiles panel, generated under runs/ on first use
+        result = measure_data_speed(RunContext(progress=False).store("tiles").path, seconds=args.seconds)
     else:
         result = measure_train_speed(seconds=args.seconds)
     if args.json:

@@ -22,7 +22,7 @@ from pbbench.train.data import TensorData, group_batches, record_batches
 from pbbench.train.decision_head import calibrate, train_decision_head
 from pbbench.train.losses import decision_loss, height_l1, loss_terms, matched_loss, outcome_l1
 from pbbench.train.mpm import train_fold
-from pbbench.train.speed import measure_train_speed
+from pbbench.train.speed import measure_data_speed, measure_train_speed
 from pbbench.train.stages import (
     FrozenCache,
     adamw,
@@ -44,5 +44,6 @@ __all__ = [
     "train_local", "train_history", "train_models", "load_or_train",
     "CHECKPOINT_FORMAT", "key_of", "load_checkpoint", "save_checkpoint",
     "ablation_inputs", "train_arm", "train_fold", "train_decision_head", "calibrate",
+    "measure_data_speed",
     "measure_train_speed",
 ]  # fmt: skip

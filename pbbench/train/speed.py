@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -22,6 +23,7 @@ from pbbench.models.synthetic import random_batch
 from pbbench.train.config import TrainConfig, seeded_model
 from pbbench.train.data import TensorData
 from pbbench.train.stages import FrozenCache, adamw, local_step, residual_step, rollout_step
+from pbdata import torch as pbdata_torch
 
 PAPER_TRAIN_RECORDS = 1280
 """Training transitions of the information-ablation panel (App. B)."""
@@ -112,4 +114,26 @@ def measure_train_speed(models: Sequence[str] = tuple(MODELS), seconds: float = 
         out["paper_train_limit_s"] = PAPER_LIMIT_S
     finally:
         torch.set_num_threads(threads)
+    return out
+
+
+def measure_data_speed(store_path: str | Path, seconds: float = 2.0, workers: Sequence[int] = (0, 2),
+                       batch_size: int = 64) -> dict[str, float]:
+    """Samples/s of a shuffled ``pbdata.torch`` DataLoader over ``store_path`` against the rate training consumes.
+
+    Keys: ``loader/<read>/workers<n>_samples_per_s`` for read "zarr" (each batch read from the store) and
+    "in_memory" (each process reads every field once); ``train_consumption_samples_per_s``, the fastest
+    CPU training stage of any model (the most a loader must feed, ``measure_train_speed``), and
+    ``loader/<read>/workers<n>_ratio`` = loader rate / consumption (goal >= 10).
+    """
+    out: dict[str, float] = {}
+    for read, in_memory in (("zarr", False), ("in_memory", True)):
+        for n, rate in pbdata_torch.measure(store_path, seconds, workers=workers, batch_size=batch_size,
+                                            in_memory=in_memory).items():
+            out[f"loader/{read}/workers{n}_samples_per_s"] = float(rate)
+    train = measure_train_speed(seconds=seconds, devices=["cpu"])
+    consume = max(v for k, v in train.items() if k.endswith("_samples_per_s"))
+    out["train_consumption_samples_per_s"] = float(consume)
+    for key in [k for k in out if k.startswith("loader/")]:
+        out[key.replace("_samples_per_s", "_ratio")] = out[key] / consume
     return out
