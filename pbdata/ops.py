@@ -528,4 +528,4 @@ def _save_stats(store: Store, key: str, result: dict) -> None:
         saved["by_split"] = dict(saved["by_split"], **{key: result})
         group.attrs[STATS_ATTR] = saved
     finally:
-        lock.close()
+        lock.release()
