@@ -16,8 +16,6 @@ differences (mean over seeds) with their interval over segments.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pandas as pd
 
@@ -177,11 +175,6 @@ def table5(ctx: RunContext) -> tuple[list[lb.Row], dict]:
                           "shuffled_history_matching": first["shuffle"],
                           "selected": {str(k): v["chosen"] for k, v in per_seed.items()}}}
     return rows, meta
-
-
-def default_scan_store(ctx: RunContext) -> Path:
-    """Path of the simulated-scanner store at this scale (built on first use)."""
-    return ctx.root / "data" / ctx.scale / f"scans-seed{ctx.data_seed}.zarr"
 
 
 REAL_TABLES = {"table5": table5}
