@@ -127,10 +127,14 @@ def _ops_parsers(sub) -> None:
 
     st = sub.add_parser("stats", help="per-field mean/std/min/max/quantiles of valid records, saved in the store",
                         description="One streaming pass; saved in the store's attributes (outside its content hash) "
-                                    "and read back by pbdata.ops.stats(store, split).")
+                                    "keyed by the selected records, and reused by training normalisation when it "
+                                    "reads the same records (the benchmark trains on --split train, with --targets "
+                                    "for matched panels).")
     st.add_argument("store", help="path of a pbdata zarr store")
     st.add_argument("--split", default=None, help="only this split's records (train, dev, test, ...)")
     st.add_argument("--split-seed", type=_non_negative, default=0, help="seed of segment_split (default 0)")
+    st.add_argument("--targets", action="store_true",
+                    help="only matched-group targets, where the store has matched groups (what the benchmark trains on)")
     st.add_argument("--json", action="store_true", help="print the statistics as JSON")
 
 
@@ -153,18 +157,18 @@ def _run_ops(args: argparse.Namespace) -> int:
                            scenario=args.scenario, collection=args.collection, valid=args.valid,
                            scoop_min=args.scoops[0], scoop_max=args.scoops[1], episode=args.episode,
                            split=args.split, split_seed=args.split_seed, overwrite=args.overwrite)
-            kept = s.config["records"]
+            kept = s.meta["provenance"][-1]["records"]
             print(f"{args.out}: {s.n_records} records ({kept['matched']} matching, {kept['history_context']} "
                   f"earlier history), {s.n_episodes} segments, hash {s.content_hash[:16]}")
         elif args.command == "merge":
             s = ops.merge(args.stores, args.out, overwrite=args.overwrite)
-            print(f"{args.out}: {s.n_records} records, {s.n_episodes} segments ({len(s.config['renamed'])} renamed), "
+            print(f"{args.out}: {s.n_records} records, {s.n_episodes} segments ({len(s.meta['provenance'][-1]['renamed'])} renamed), "
                   f"hash {s.content_hash[:16]}")
         elif args.command == "export":
             paths = ops.export(args.store, args.out, args.format, overwrite=args.overwrite)
             print(", ".join(map(str, paths)))
         else:
-            r = ops.stats(args.store, args.split, args.split_seed)
+            r = ops.stats(args.store, args.split, args.split_seed, targets_only=args.targets)
             print(json.dumps(r, indent=2) if args.json else _format_stats(r))
         return 0
     except PbdataError as e:
@@ -173,7 +177,9 @@ def _run_ops(args: argparse.Namespace) -> int:
 
 
 def _format_stats(r: dict) -> str:
-    lines = [f"{r['records']} valid records" + (f" of split {r['split']}" if r["split"] else "")]
+    sel = r["selection"]
+    lines = [f"{r['records']} valid records" + (f" of split {sel['split']}" if sel["split"] else "")
+             + (" (matched-group targets)" if sel["targets_only"] else "") + f", saved under {sel['key']}"]
     lines.append(f"{'field':<34}{'count':>10}{'mean':>12}{'std':>12}{'min':>12}{'median':>12}{'max':>12}")
     f = lambda x: f"{x:>12.4g}" if x is not None else f"{'-':>12}"  # noqa: E731
     for name, s in r["fields"].items():

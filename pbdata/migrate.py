@@ -77,7 +77,7 @@ def migrate(src: str | os.PathLike, out: str | os.PathLike) -> tuple[Store, list
         digests = np.asarray(new["episodes/digest"][: int(meta["committed"]["episodes"])])
         meta["content_hash"] = content_hash(digests, SCHEMA_VERSION)
         meta["provenance"] = [*meta.get("provenance", []), {
-            "operation": "migrate", "from_version": version, "to_version": SCHEMA_VERSION,
+            "operation": "migrate", "arguments": {}, "from_version": version, "to_version": SCHEMA_VERSION,
             "parents": [{"content_hash": group.attrs["pilebelief"]["content_hash"], "schema_version": version,
                          "location": str(loc)}],
             "code_version": code_version(),

@@ -14,14 +14,19 @@ Rules:
   keeps the id and the others get fresh ids above every input's largest, in the same order;
   an episode identical in two inputs (same digest) is kept once. The output and its content
   hash depend only on the set of input episodes, never on the argument order.
-- Every derived store's ``config`` is its provenance: the operation, its arguments, and each
-  parent's path, content hash, generator and config.
+- ``merge`` joins matched groups only where the inputs share an episode of the group; unrelated
+  groups that happen to carry one label are relabelled (``_matched_groups``).
+- Every derived store's ``meta["provenance"]`` is a list of steps (as ``pbdata migrate`` writes):
+  the operation, its arguments, each parent's location, content hash, version, generator and own
+  provenance, and the code version. Its generator and config are the parents' when they share
+  them (a selection reads as the data it came from), else ``pbdata.merge`` with each parent's.
 
 Bad input raises ``OpsError`` (one line, the CLI exits 2) before anything is written.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import zipfile
@@ -31,12 +36,11 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-import zarr
 
 from pbdata import splits
 from pbdata.errors import PbdataError
 from pbdata.schema import FIELD_BY_NAME, OUTCOME_NAMES, REQUIRED_FIELDS, SCALAR_FIELDS
-from pbdata.store import RECORD_SHARD, Store
+from pbdata.store import RECORD_SHARD, Store, code_version
 
 STATS_ATTR = "pilebelief_stats"
 QUANTILES = (0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99)
@@ -49,7 +53,7 @@ class OpsError(PbdataError):
     """Bad input to select, merge, export or stats (the CLI prints it and exits 2)."""
 
 
-class _Columns:
+class EpisodeColumns:
     """An episode as columns, for ``Store.append`` (which needs ``len`` and ``columns()``)."""
 
     __slots__ = ("data", "hidden")
@@ -65,8 +69,33 @@ class _Columns:
 
 
 def _parent(store: Store) -> dict:
-    return {"path": str(store.path), "content_hash": store.content_hash, "generator": store.meta["generator"],
-            "schema_version": store.meta["schema_version"], "config": store.config}
+    """A parent as a provenance entry names it: where it was read, its hash, version and generator,
+    and its own provenance (so a derived store's history reaches the generated stores)."""
+    out = {"location": str(store.path), "content_hash": store.content_hash, "generator": store.meta["generator"],
+           "schema_version": store.meta["schema_version"]}
+    if store.meta.get("provenance"):
+        out["provenance"] = store.meta["provenance"]
+    return out
+
+
+def _step(operation: str, arguments: Mapping, parents: Sequence[Store], **facts) -> dict:
+    """One provenance entry (``meta["provenance"]``, the same shape ``pbdata migrate`` writes)."""
+    return {"operation": operation, "arguments": dict(arguments),
+            "parents": sorted((_parent(p) for p in parents), key=lambda p: p["content_hash"]),
+            "code_version": code_version(), **facts}
+
+
+def _origin(stores: Sequence[Store]) -> tuple[str, dict]:
+    """(generator, config) of a derived store: the parents' own when they share them, so tables
+    and ``pbdata info`` read a selection as the data it came from; else ``pbdata.merge`` and the
+    parents' configs by content hash."""
+    generators = {s.meta["generator"] for s in stores}
+    configs = {json.dumps(s.config, sort_keys=True) for s in stores}
+    if len(generators) == 1 and len(configs) == 1:
+        return stores[0].meta["generator"], stores[0].config
+    ordered = sorted(stores, key=lambda s: s.content_hash)
+    return "pbdata.merge", {"merged": [{"content_hash": s.content_hash, "generator": s.meta["generator"],
+                                        "config": s.config} for s in ordered]}
 
 
 def _check_out(out: str | os.PathLike, overwrite: bool, inputs: Sequence[Store] = ()) -> Path:
@@ -78,13 +107,15 @@ def _check_out(out: str | os.PathLike, overwrite: bool, inputs: Sequence[Store] 
     return out
 
 
-def _create_like(store: Store, out: Path, generator: str, config: Mapping, overwrite: bool,
-                 records: int, batches: int) -> Store:
+def _create_like(stores: Sequence[Store], out: Path, step: dict, overwrite: bool, records: int,
+                 batches: int) -> Store:
+    store = stores[0]
     optional = [n for n in store.fields if n not in REQUIRED_FIELDS]
     hidden = {n: (d, tuple(s)) for n, (d, s) in store.meta["hidden_fields"].items()}
+    generator, config = _origin(stores)
     return Store.create(out, generator=generator, config=config, optional_fields=optional, hidden_fields=hidden,
                         grid=store.grid, mode="overwrite" if overwrite else "create", planned_units=batches,
-                        planned_records=records)
+                        planned_records=records, provenance=[step])
 
 
 def _read_records(store: Store, rows: np.ndarray) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
@@ -174,16 +205,16 @@ def select(
     args = {"material_group": list(material_group), "source": list(source), "scenario": list(scenario),
             "collection": list(collection), "valid": valid, "scoop_min": scoop_min, "scoop_max": scoop_max,
             "episode": list(episode), "split": list(split), "split_seed": split_seed}
-    config = {"operation": "select", "arguments": args, "parents": [_parent(store)],
-              "records": {"matched": int(matched.size), "history_context": total - int(matched.size)}}
-    with _create_like(store, out, "pbdata.select", config, overwrite, total, len(groups)) as dst:
+    step = _step("select", args, [store],
+                 records={"matched": int(matched.size), "history_context": total - int(matched.size)})
+    with _create_like([store], out, step, overwrite, total, len(groups)) as dst:
         for u, group in enumerate(groups, start=1):
             rows = np.concatenate([np.arange(*ranges[i]) for i in group])
             data, hidden = _read_records(store, rows)
             eps, pos = [], 0
             for i in group:
                 k = ranges[i][1] - ranges[i][0]
-                eps.append(_Columns({n: a[pos:pos + k] for n, a in data.items()},
+                eps.append(EpisodeColumns({n: a[pos:pos + k] for n, a in data.items()},
                                     {n: a[pos:pos + k] for n, a in hidden.items()}))
                 pos += k
             dst.append(eps, units_done=u)
@@ -240,16 +271,54 @@ def merge(inputs: Sequence[str | os.PathLike], out: str | os.PathLike, *, overwr
     order = sorted(keys, key=lambda k: new_id[k])
     total = sum(entries[k][2] for k in order)
     groups = _batches([entries[k][2] for k in order], batch_records)
-    parents = sorted((_parent(s) for s in stores), key=lambda p: p["content_hash"])
-    config = {"operation": "merge", "arguments": {"inputs": len(stores)}, "parents": parents,
-              "renamed": renamed, "duplicates_dropped": sum(s.n_episodes for s in stores) - len(keys)}
-    with _create_like(first, out, "pbdata.merge", config, overwrite, total, len(groups)) as dst:
+    relabel, regrouped = _matched_groups(stores)
+    step = _step("merge", {"inputs": len(stores)}, stores, renamed=renamed, regrouped=regrouped,
+                 duplicates_dropped=sum(s.n_episodes for s in stores) - len(keys))
+    with _create_like(stores, out, step, overwrite, total, len(groups)) as dst:
         for u, group in enumerate(groups, start=1):
-            dst.append(_merge_batch(stores, [order[j] for j in group], entries, new_id), units_done=u)
+            dst.append(_merge_batch(stores, [order[j] for j in group], entries, new_id, relabel), units_done=u)
     return Store.open(out)
 
 
-def _merge_batch(stores, keys, entries, new_id) -> list[_Columns]:
+def _matched_groups(stores: Sequence[Store]) -> tuple[list[dict[int, int]], list[dict]]:
+    """Per input, {matched_group label -> new label} for labels that must change, and the record of it.
+
+    A label of two inputs names one group when the two share an episode (same digest: one
+    parent's group, selected or copied twice); otherwise the groups are unrelated and must not
+    join. Of the unrelated groups under one label, the one whose smallest episode digest is
+    smallest keeps it and the others get fresh labels above every input's largest, in that order,
+    so the result does not depend on the order of the inputs."""
+    members: dict[int, list[tuple[int, set[bytes]]]] = {}  # label -> [(input, digests of its episodes)]
+    top = -1
+    for i, s in enumerate(stores):
+        starts = s.episode_starts()
+        group = s.read("matched_group")
+        digests = [bytes(d) for d in s.read_digests()]
+        ep = np.searchsorted(starts, np.arange(s.n_records), side="right") - 1
+        by_label: dict[int, set[bytes]] = {}
+        for label, e in set(zip(group[group >= 0].tolist(), ep[group >= 0].tolist())):
+            by_label.setdefault(label, set()).add(digests[e])
+        for label, ds in by_label.items():
+            members.setdefault(label, []).append((i, ds))
+        top = max(top, int(group.max(initial=-1)))
+    relabel: list[dict[int, int]] = [{} for _ in stores]
+    regrouped, fresh = [], top + 1
+    for label in sorted(members):
+        clusters: list[tuple[set[int], set[bytes]]] = []  # inputs and digests of one real group
+        for i, ds in members[label]:
+            hit = [c for c in clusters if c[1] & ds]
+            merged = ({i}.union(*(c[0] for c in hit)), ds.union(*(c[1] for c in hit)))
+            clusters = [c for c in clusters if not any(c is h for h in hit)] + [merged]
+        clusters.sort(key=lambda c: min(c[1]))
+        for inputs, _ in clusters[1:]:
+            for i in sorted(inputs):
+                relabel[i][label] = fresh
+                regrouped.append({"parent": stores[i].content_hash, "matched_group": label, "new_matched_group": fresh})
+            fresh += 1
+    return relabel, sorted(regrouped, key=lambda r: (r["new_matched_group"], r["parent"]))
+
+
+def _merge_batch(stores, keys, entries, new_id, relabel) -> list[EpisodeColumns]:
     """The episodes ``keys`` as columns, read with one call per field and input store."""
     by_store: dict[int, list] = {}
     for key in keys:
@@ -267,7 +336,10 @@ def _merge_batch(stores, keys, entries, new_id) -> list[_Columns]:
             d = {f: a[pos:pos + n] for f, a in data.items()}
             if new_id[k] != k[0]:
                 d["episode_id"] = np.full(n, new_id[k], dtype=d["episode_id"].dtype)
-            columns[k] = _Columns(d, {f: a[pos:pos + n] for f, a in hidden.items()})
+            if relabel[i]:
+                g = d["matched_group"]
+                d["matched_group"] = np.array([relabel[i].get(int(x), int(x)) for x in g], dtype=g.dtype)
+            columns[k] = EpisodeColumns(d, {f: a[pos:pos + n] for f, a in hidden.items()})
             pos += n
     return [columns[k] for k in keys]
 
@@ -459,38 +531,61 @@ def stats_fields(store: Store) -> list[str]:
     return [n for n in store.fields if FIELD_BY_NAME[n].np_dtype.kind == "f"]
 
 
-def _stats_key(split: str | None, seed: int) -> str:
-    return "all" if split is None else f"{split}@seed{seed}"
-
-
-def compute_stats(store: Store, split: str | None = None, split_seed: int = 0,
-                  batch_records: int = RECORD_SHARD) -> dict[str, Any]:
-    """Per-field statistics over the valid records (of ``split``), one streaming pass.
-
-    Each field gives per-component (crop fields: over all cells) count, mean, std (population),
-    min, max, quantiles ``QUANTILES`` and their error bound; NaN values (unmeasured or masked) are
-    left out. A record that is not valid is left out entirely, as training targets leave it out.
-    """
+def selection_rows(store: Store, split: str | None = None, split_seed: int = 0, targets_only: bool = False,
+                   records: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
+    """Record numbers (increasing) that statistics cover: the valid records, of ``split`` when
+    given, only matched-group targets when ``targets_only`` and the store has matched groups (as the
+    benchmark trains on them), and only ``records`` when given."""
     index = store.index()
     keep = index["valid"].to_numpy().astype(bool)
     if split is not None:
         names = record_split(store, index, split_seed)
         keep &= _values(pd.DataFrame({"split": names}), "split", [split], "--split")
+    group = index["matched_group"].to_numpy()
+    if targets_only and (group >= 0).any():
+        keep &= group >= 0
+    if records is not None:
+        chosen = np.zeros(len(keep), dtype=bool)
+        rows = np.asarray(records, dtype=np.int64)
+        if rows.size and (rows.min() < 0 or rows.max() >= len(keep)):
+            raise OpsError(f"records: record numbers must lie in 0..{len(keep) - 1} of {store.path}")
+        chosen[rows] = True
+        keep &= chosen
+    return np.flatnonzero(keep)
+
+
+def selection_key(rows: np.ndarray) -> str:
+    """The key statistics of record numbers ``rows`` are saved under: sha256 of the numbers, so any
+    two ways of naming one selection (``--split train`` or the records a training run reads) share it."""
+    return "records:" + hashlib.sha256(np.asarray(rows, dtype="<i8").tobytes()).hexdigest()[:32]
+
+
+def compute_stats(store: Store, rows: np.ndarray, batch_records: int = RECORD_SHARD) -> dict[str, Any]:
+    """Per-field statistics over record numbers ``rows`` (``selection_rows``), one streaming pass.
+
+    Each field gives per-component (crop fields: over all cells) count, mean, std (population),
+    min, max, quantiles ``QUANTILES`` and their error bound. NaN values are left out, and so are
+    values no measurement stands behind: crop cells outside their validity mask, outcome channels
+    whose ``outcome_measured`` is False (exactly the targets a training loss counts).
+    """
+    keep = np.zeros(store.n_records, dtype=bool)
+    keep[rows] = True
     fields = stats_fields(store)
     width = {n: FIELD_BY_NAME[n].shape[-1] if FIELD_BY_NAME[n].components else 1 for n in fields}
     acc = {n: _Moments(width[n]) for n in fields}
     for sl in _chunks(store.n_records, batch_records):
-        rows = keep[sl]
-        if not rows.any():
+        sub = keep[sl]
+        if not sub.any():
             continue
         for n in fields:
-            a = store.read(n, sl)[rows].astype(np.float64)
+            a = store.read(n, sl)[sub].astype(np.float64)
             policy = FIELD_BY_NAME[n].nan
             if policy.startswith("masked:"):  # cells outside the mask hold no measurement
-                a[~store.read(policy.split(":", 1)[1], sl)[rows]] = np.nan
+                a[~store.read(policy.split(":", 1)[1], sl)[sub]] = np.nan
+            elif policy == "flagged":  # a channel the domain does not measure
+                a[~store.read("outcome_measured", sl)[sub]] = np.nan
             acc[n].update(a.reshape(-1, width[n]))  # (records * cells, components)
-    out = {"records": int(keep.sum()), "split": split, "split_seed": split_seed, "histogram_bins": HIST_BINS,
-           "fields": {}}
+    out = {"records": int(len(rows)), "histogram_bins": HIST_BINS, "fields": {}}
     for n in fields:
         r = acc[n].result()
         r["components"] = list(FIELD_BY_NAME[n].components) or [n]
@@ -498,34 +593,35 @@ def compute_stats(store: Store, split: str | None = None, split_seed: int = 0,
     return out
 
 
-def stats(store: Store | str | os.PathLike, split: str | None = None, split_seed: int = 0,
+def stats(store: Store | str | os.PathLike, split: str | None = None, split_seed: int = 0, *,
+          targets_only: bool = False, records: Sequence[int] | np.ndarray | None = None,
           save: bool = True) -> dict[str, Any]:
-    """The stored statistics of ``store`` (for ``split``), computed and saved first when absent
-    or made for other content. Saved in the root attribute ``pilebelief_stats`` beside the store's
-    ``pilebelief`` attributes, keyed by the content hash, so the hash itself never changes."""
+    """The stored statistics of a selection of ``store`` (``selection_rows``), computed and saved
+    first when absent or made for other content.
+
+    Saved as the store annotation ``pilebelief_stats`` ({content_hash, by_selection: {key: result}}),
+    keyed by ``selection_key`` of the selected records, so the content hash never changes and
+    training (``pbbench.train.outcome_normalisation``) reuses what ``pbdata stats`` wrote for the
+    same records. ``result["selection"]`` says how the selection was named when first saved.
+    """
     store = store if isinstance(store, Store) else Store.open(store)
-    key = _stats_key(split, split_seed)
-    saved = dict(store._group.attrs.get(STATS_ATTR) or {})
-    if saved.get("content_hash") == store.content_hash and key in saved.get("by_split", {}):
-        return saved["by_split"][key]
-    result = compute_stats(store, split, split_seed)
+    rows = selection_rows(store, split, split_seed, targets_only, records)
+    if not rows.size:
+        raise OpsError(f"stats: no valid record of {store.path} in this selection; `pbdata info {store.path}` "
+                       "lists its splits and groups")
+    key = selection_key(rows)
+    saved = store.annotation(STATS_ATTR) or {}
+    if saved.get("content_hash") == store.content_hash and key in saved.get("by_selection", {}):
+        return saved["by_selection"][key]
+    result = compute_stats(store, rows)
+    result["selection"] = {"split": split, "split_seed": split_seed, "targets_only": targets_only,
+                           "records_given": records is not None, "key": key}
     if save:
+        if saved.get("content_hash") != store.content_hash:
+            saved = {"content_hash": store.content_hash, "by_selection": {}}
+        saved["by_selection"] = dict(saved["by_selection"], **{key: result})
         try:
-            _save_stats(store, key, result)
+            store.annotate(STATS_ATTR, saved)
         except (OSError, PbdataError):  # a read-only copy, or a writer holds the store: return them unsaved
             pass
     return result
-
-
-def _save_stats(store: Store, key: str, result: dict) -> None:
-    lock = Store._acquire(store.path)  # the writer lock: no generate or append runs meanwhile
-    try:
-        group = zarr.open_group(zarr.storage.LocalStore(store.path), mode="r+")
-        meta = group.attrs.get("pilebelief") or {}
-        saved = dict(group.attrs.get(STATS_ATTR) or {})
-        if saved.get("content_hash") != meta.get("content_hash"):
-            saved = {"content_hash": meta.get("content_hash"), "by_split": {}}
-        saved["by_split"] = dict(saved["by_split"], **{key: result})
-        group.attrs[STATS_ATTR] = saved
-    finally:
-        lock.release()

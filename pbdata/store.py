@@ -13,6 +13,8 @@ Layout::
     │                          per run of episodes), made_on (optional: [{episodes: [first, stop),
     │                          device, ...}], what the generator simulated them on); the last
     │                          three lie outside the hash
+    │                          Other root attributes are annotations (``Store.annotate``):
+    │                          derived facts such as statistics, outside the hash
     ├── records/<field>/       (N, *shape) one array per data field of pbdata.schema
     ├── hidden/<field>/        (N, ...) simulator state that models never receive
     └── episodes/
@@ -398,6 +400,7 @@ class Store:
         mode: str = "create",
         planned_units: int | None = None,
         planned_records: int | None = None,
+        provenance: Sequence[Mapping[str, Any]] | None = None,
     ) -> Store:
         """Create (or resume, or overwrite) a store and return it open for appending.
 
@@ -407,6 +410,8 @@ class Store:
         planned_units / planned_records: what the writer sets out to commit (``units_done``
         counts against the first), so a store cut short reads as partial; records may be None
         when unit sizes vary.
+        provenance: for a store derived from others (``pbdata.ops``, ``pbdata.migrate``), the steps
+        that made it, kept as ``meta["provenance"]`` (outside the content hash).
         """
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
@@ -432,6 +437,8 @@ class Store:
             "committed": {"records": 0, "episodes": 0, "units": 0},
             "content_hash": content_hash([]),
         }
+        if provenance:
+            meta["provenance"] = json.loads(_canonical(list(provenance)))
         if planned_units is not None:
             meta["planned"] = {"units": int(planned_units),
                                "records": None if planned_records is None else int(planned_records)}
@@ -691,6 +698,40 @@ class Store:
     @property
     def grid(self) -> CropGrid:
         return CropGrid.from_dict(self.meta["grid"])
+
+    # ------------------------------------------------------------- annotations
+    def annotation(self, name: str) -> Any | None:
+        """The root attribute ``name`` that ``annotate`` wrote (None when absent), read fresh
+        from the store so another process's annotation is seen."""
+        self._check_annotation_name(name)
+        try:
+            group = zarr.open_group(self._zstore, mode="r")
+        except Exception:  # a URL that went away: nothing to read
+            return None
+        return group.attrs.get(name)
+
+    def annotate(self, name: str, value: Any) -> None:
+        """Write the JSON value ``value`` as root attribute ``name`` beside the store's
+        ``pilebelief`` attributes: a derived fact (e.g. statistics) that leaves the records and the
+        content hash unchanged. Holds the writer lock while writing; zip and URL stores are
+        read-only (StoreError), and so is a store whose writer is running."""
+        self._check_annotation_name(name)
+        if (refusal := _read_only_refusal(self.path)) is not None:
+            raise StoreError(refusal)
+        if self.writable:  # through the writer's own group, so its next commit keeps the annotation
+            self._group.attrs[name] = value
+            return
+        lock = self._acquire(Path(self.path))
+        try:
+            zarr.open_group(zarr.storage.LocalStore(self.path), mode="r+").attrs[name] = value
+        finally:
+            lock.release()
+
+    @staticmethod
+    def _check_annotation_name(name: str) -> None:
+        if name == "pilebelief" or not name:
+            raise StoreError(f"annotation name {name!r}: reserved for the store's own attributes; "
+                             "use a name of your own, e.g. 'pilebelief_stats'")
 
     def read(self, name: str, sel: slice | Sequence[int] | np.ndarray = slice(None)) -> np.ndarray:
         """Read committed records of data field ``name``; ``sel`` is a slice or record numbers."""

@@ -10,7 +10,7 @@ import torch
 
 from pbbench.models.ablation import ARMS, InfoAblationNet
 from pbbench.protocols import metrics
-from pbbench.train import TrainConfig, ablation_inputs, configure_torch, train_arm
+from pbbench.train import TrainConfig, ablation_inputs, configure_torch, outcome_normalisation, train_arm
 from pbdata.dataset import TransitionView
 
 
@@ -35,4 +35,5 @@ def information_ablation(train: TransitionView, val: TransitionView, cfg: TrainC
     """{arm: scores on ``val``} for each arm trained on ``train`` with ``cfg``."""
     configure_torch(cfg)
     tr, va = ablation_inputs(train, cfg.device), ablation_inputs(val, cfg.device)
-    return {arm: score(train_arm(arm, tr, cfg), va) for arm in arms}
+    norm = outcome_normalisation(train.store, train.records)  # the store's saved training statistics
+    return {arm: score(train_arm(arm, tr, cfg, norm), va) for arm in arms}

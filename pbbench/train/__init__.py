@@ -18,7 +18,7 @@ from __future__ import annotations
 from pbbench.train.ablation import ablation_inputs, train_arm
 from pbbench.train.checkpoint import CHECKPOINT_FORMAT, key_of, load_checkpoint, save_checkpoint
 from pbbench.train.config import TrainConfig, configure_torch, derive_seed, seeded_model
-from pbbench.train.data import TensorData, group_batches, record_batches
+from pbbench.train.data import TensorData, group_batches, outcome_normalisation, record_batches
 from pbbench.train.decision_head import calibrate, train_decision_head
 from pbbench.train.losses import decision_loss, height_l1, loss_terms, matched_loss, outcome_l1
 from pbbench.train.mpm import train_fold
@@ -38,7 +38,7 @@ from pbbench.train.stages import (
 
 __all__ = [
     "TrainConfig", "configure_torch", "derive_seed", "seeded_model",
-    "TensorData", "group_batches", "record_batches",
+    "TensorData", "group_batches", "outcome_normalisation", "record_batches",
     "decision_loss", "height_l1", "loss_terms", "matched_loss", "outcome_l1",
     "FrozenCache", "adamw", "exposed_events", "local_step", "residual_step", "rollout_step",
     "train_local", "train_history", "train_models", "load_or_train",

@@ -43,12 +43,14 @@ def ablation_inputs(view: TransitionView, device: str = "cpu", batch_size: int =
     return {k: torch.cat(v) for k, v in parts.items()}
 
 
-def train_arm(arm: str, data: dict[str, torch.Tensor], cfg: TrainConfig) -> InfoAblationNet:
+def train_arm(arm: str, data: dict[str, torch.Tensor], cfg: TrainConfig,
+              normalisation: tuple[torch.Tensor, torch.Tensor] | None = None) -> InfoAblationNet:
     """Train one arm on ``data`` (``ablation_inputs`` output) with ``cfg``'s seed,
-    local_epochs x epoch_scale, local_lr, batch_size, weight_decay and grad_clip."""
+    local_epochs x epoch_scale, local_lr, batch_size, weight_decay and grad_clip; outcome
+    ``normalisation`` (mean, std) defaults to the statistics of ``data``'s targets."""
     torch.manual_seed(derive_seed(cfg.seed, "ablation", "init"))  # the same initial weights for every arm
     net = InfoAblationNet(arm).to(cfg.device)
-    net.set_outcome_normalisation(*TensorData(data).outcome_stats())  # training-split statistics
+    net.set_outcome_normalisation(*(normalisation or TensorData(data).outcome_stats()))  # training-split statistics
     opt = adamw(net.parameters(), cfg.local_lr, cfg)
     rng = np.random.default_rng(derive_seed(cfg.seed, "ablation", "batches"))  # the same batch order too
     no_match = dataclasses.replace(cfg, matched_weight=0.0)  # random record batches: no matched groups

@@ -9,20 +9,38 @@ import torch
 
 from pbbench.data import to_torch
 from pbbench.features import JOINT_SCALES
+from pbdata import ops
 from pbdata.dataset import TransitionView
+from pbdata.store import Store
+
+
+def _scales(mean: torch.Tensor, std: torch.Tensor, count: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mean, std) as float32 (4,), a channel with no spread or fewer than two values scaled by J's c."""
+    std = torch.where((std > 0) & (count > 1), std, torch.tensor(JOINT_SCALES, dtype=std.dtype, device=std.device))
+    return mean.float().cpu(), std.float().cpu()
+
+
+def outcome_normalisation(store: Store, records: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std (4,) of the measured outcomes of target ``records`` (valid ones), read from the
+    store's saved statistics (``pbdata stats``; computed in one pass and saved when absent)."""
+    s = ops.stats(store, records=records)["fields"]["outcome"]
+    none0 = lambda v: [0.0 if x is None else x for x in v]  # noqa: E731  (a channel never measured)
+    return _scales(torch.tensor(none0(s["mean"]), dtype=torch.float64), torch.tensor(none0(s["std"]), dtype=torch.float64),
+                   torch.tensor(s["count"], dtype=torch.float64))
 
 
 class TensorData:
     """A TransitionView held as tensors: every batch key as an (N, ...) tensor on a device."""
 
-    def __init__(self, tensors: Mapping[str, torch.Tensor]):
+    def __init__(self, tensors: Mapping[str, torch.Tensor], source: TransitionView | None = None):
         self.tensors = dict(tensors)
         self.n = int(next(iter(self.tensors.values())).shape[0])
+        self.source = source  # the view the tensors came from: its store holds their statistics
 
     @classmethod
     def from_view(cls, view: TransitionView, device: str | torch.device = "cpu", chunk: int = 256) -> TensorData:
         parts = [to_torch(view.batch(np.arange(i, min(i + chunk, len(view)))), device) for i in range(0, len(view), chunk)]
-        return cls({k: torch.cat([p[k] for p in parts]) for k in parts[0]})
+        return cls({k: torch.cat([p[k] for p in parts]) for k in parts[0]}, source=view)
 
     def __len__(self) -> int:
         return self.n
@@ -32,13 +50,14 @@ class TensorData:
         return {k: v[idx] for k, v in self.tensors.items()}
 
     def outcome_stats(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Mean and std (4,) of measured target outcomes (training-split normalisation)."""
+        """Mean and std (4,) of measured target outcomes (training-split normalisation): the store's
+        saved statistics of these targets when the tensors came from a view, else from the tensors."""
+        if self.source is not None:
+            return outcome_normalisation(self.source.store, self.source.records)
         y, m = self.tensors["target_outcome"].double(), self.tensors["target_outcome_measured"].double()
         n = m.sum(0).clamp_min(1)
         mean = (y * m).sum(0) / n
-        std = (((y - mean) ** 2 * m).sum(0) / n).sqrt()
-        std = torch.where((std > 0) & (m.sum(0) > 1), std, torch.tensor(JOINT_SCALES, dtype=std.dtype, device=std.device))
-        return mean.float().cpu(), std.float().cpu()
+        return _scales(mean, (((y - mean) ** 2 * m).sum(0) / n).sqrt(), m.sum(0))
 
 
 def group_batches(matched_group: np.ndarray, groups_per_update: int, rng: np.random.Generator,

@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from conftest import HIDDEN, make_episode, scene_seed_store
 
-from pbdata import ops
+from pbdata import ops, ops_perf
 from pbdata.cli import main
 from pbdata.dataset import TransitionView
 from pbdata.schema import OUTCOME_NAMES
@@ -45,8 +45,10 @@ def test_select_keeps_history_so_views_match_the_parent(src, tmp_path):
         for key in a:
             if key != "record":
                 np.testing.assert_array_equal(a[key], b[key], err_msg=f"{window} {key}")
-    assert out.config["parents"][0]["content_hash"] == src.content_hash
-    assert out.config["operation"] == "select" and out.config["arguments"]["material_group"] == [1475]
+    (step,) = out.meta["provenance"]
+    assert step["parents"][0]["content_hash"] == src.content_hash
+    assert step["operation"] == "select" and step["arguments"]["material_group"] == [1475]
+    assert (out.meta["generator"], out.config) == (src.meta["generator"], src.config)  # reads as its parent's data
 
 
 def test_select_whole_episodes_keep_their_digests(src, tmp_path):
@@ -109,11 +111,38 @@ def test_merge_is_order_independent_and_renames_only_collisions(tmp_path):
     assert ab.content_hash == ba.content_hash and ab.validate() == []
     ids = ab.read("episode_id", ab.episode_starts()[:-1])
     assert sorted(ids) == [0, 1, 2, 3, 4, 5] and ab.n_records == 24
-    (r,) = ab.config["renamed"]
+    (step,) = ab.meta["provenance"]
+    (r,) = step["renamed"]
     assert r["episode_id"] == 2 and r["new_episode_id"] == 5 and r["parent"] in (a.content_hash, b.content_hash)
-    assert sorted(p["content_hash"] for p in ab.config["parents"]) == sorted([a.content_hash, b.content_hash])
+    assert sorted(p["content_hash"] for p in step["parents"]) == sorted([a.content_hash, b.content_hash])
     aa = ops.merge([a.path, a.path], tmp_path / "aa.zarr")  # the same episodes twice are kept once
-    assert aa.content_hash == a.content_hash and aa.config["duplicates_dropped"] == 3
+    assert aa.content_hash == a.content_hash and aa.meta["provenance"][-1]["duplicates_dropped"] == 3
+
+
+def _grouped(path, first_id: int, seed: int, label: int) -> Store:
+    """Two episodes that form matched group ``label``."""
+    rng = np.random.default_rng(seed)
+    with Store.create(path, generator="test", config={}, hidden_fields=HIDDEN) as s:
+        s.append([make_episode(rng, first_id + e, 3, matched_group=label) for e in range(2)])
+    return Store.open(path)
+
+
+def test_merge_keeps_unrelated_matched_groups_apart(tmp_path):
+    """Two panels that reuse one group label stay two groups; a group met twice (a store merged with
+    a selection of itself) stays one; either way in any argument order."""
+    a = _grouped(tmp_path / "a.zarr", 0, seed=1, label=7)
+    b = _grouped(tmp_path / "b.zarr", 10, seed=2, label=7)
+    ab = ops.merge([a.path, b.path], tmp_path / "ab.zarr")
+    ba = ops.merge([b.path, a.path], tmp_path / "ba.zarr")
+    assert ab.content_hash == ba.content_hash
+    idx = ab.index()
+    groups = idx[idx["matched_group"] >= 0].groupby("matched_group")["episode_id"].apply(set).to_dict()
+    assert sorted(groups) == [7, 8] and sorted(map(sorted, groups.values())) == [[0, 1], [10, 11]]
+    (moved,) = ab.meta["provenance"][-1]["regrouped"]
+    assert moved["matched_group"] == 7 and moved["new_matched_group"] == 8
+    part = ops.select(a.path, tmp_path / "part.zarr", episode=[1])
+    again = ops.merge([a.path, part.path], tmp_path / "again.zarr")
+    assert again.content_hash == a.content_hash and again.meta["provenance"][-1]["regrouped"] == []
 
 
 def test_merge_refuses_mixed_schema_versions(tmp_path, capsys):
@@ -196,3 +225,22 @@ def test_stats_cli_prints_and_saves(src, tmp_path, capsys):
     printed = json.loads(capsys.readouterr().out)
     assert printed == ops.stats(Store.open(store.path), save=False)
     assert main(["stats", str(store.path), "--split", "nope"]) == 2
+    assert main(["stats", str(store.path), "--split", "train", "--targets"]) == 0
+    rows = ops.selection_rows(Store.open(store.path), "train", targets_only=True)
+    assert f"saved under {ops.selection_key(rows)}" in capsys.readouterr().out
+
+
+def test_replicate_copies_episodes_under_fresh_ids_and_groups(tmp_path):
+    """A replica of >= N records repeats the source's episodes whole, ids unique, groups apart,
+    and two replicas of disjoint copy ranges merge without a renaming."""
+    a = _grouped(tmp_path / "a.zarr", 0, seed=1, label=7)
+    big = ops_perf.replicate(a.path, tmp_path / "big.zarr", 20)
+    assert big.validate() == [] and big.n_records == 24  # 4 copies of 6 records
+    idx = big.index()
+    assert idx.groupby("episode_id").size().eq(3).all() and idx["episode_id"].nunique() == 8
+    assert idx.groupby("matched_group")["episode_id"].nunique().eq(2).all() and idx["matched_group"].nunique() == 4
+    np.testing.assert_array_equal(big.read("pre_height_m", slice(6, 12)), a.read("pre_height_m"))
+    other = ops_perf.replicate(a.path, tmp_path / "other.zarr", 20, first_copy=4)
+    both = ops.merge([big.path, other.path], tmp_path / "both.zarr")
+    assert both.n_records == 48 and both.meta["provenance"][-1]["renamed"] == []
+    assert both.meta["provenance"][-1]["regrouped"] == []

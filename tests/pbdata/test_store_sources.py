@@ -119,3 +119,27 @@ def test_migrate_reads_a_url_source(directory_store, tmp_path):
         fs.rm(root.rsplit("/", 1)[0], recursive=True)
     assert len(versions) == 1 and not (tmp_path / "new.zarr" / ".writer.lock").exists()
     _same_store(new, directory_store)
+
+
+def test_annotations_sit_beside_the_data_and_keep_its_hash(tmp_path, rng):
+    """annotate writes a root attribute outside the hash, is seen by other handles, survives the
+    writer's next commit, and is refused on zips, for the reserved name and while a writer runs."""
+    path = tmp_path / "s.zarr"
+    with Store.create(path, generator="test", config={}, hidden_fields=HIDDEN) as w:
+        w.append([make_episode(rng, 0, 2)])
+        w.annotate("note", {"by": "writer"})
+        w.append([make_episode(rng, 1, 2)])
+        with pytest.raises(StoreError, match="another process is writing"):
+            Store.open(path).annotate("note", 1)
+    s = Store.open(path)
+    assert s.annotation("note") == {"by": "writer"} and s.annotation("absent") is None
+    h = s.content_hash
+    s.annotate("note", [1, 2])
+    assert Store.open(path).annotation("note") == [1, 2] and Store.open(path).content_hash == h
+    assert Store.open(path).validate() == []
+    with pytest.raises(StoreError, match="reserved"):
+        s.annotate("pilebelief", {})
+    z = Store.open(zip_store(path, tmp_path / "s.zip"))
+    assert z.annotation("note") == [1, 2]
+    with pytest.raises(StoreError, match="read-only"):
+        z.annotate("note", 3)
