@@ -25,7 +25,7 @@ from pbdata.loaders.scans.render import ScannerConfig, render_worlds
 from pbdata.migrate import migrate as migrate_store
 from pbdata.scale import Scale
 from pbdata.store import Store
-from pbdata.views import ViewError, record_episode
+from pbdata.views import ViewError, record_episode, rrd_version, sdk_version, viewer_hint, viewers
 
 EXIT_PARTIAL = 3  # `pbdata validate`: valid records, but fewer units than planned (1 is damage, 2 usage)
 
@@ -50,7 +50,9 @@ def _parser() -> argparse.ArgumentParser:
                "interrupted generate): rerun its `pbdata generate` command with --resume.")
     val.add_argument("store", help="path of a pbdata zarr store")
 
-    view = sub.add_parser("view", help="write an episode as a rerun recording (.rrd) or open the viewer (viz extra)")
+    view = sub.add_parser("view", help="write an episode as a rerun recording (.rrd) or open the viewer (viz extra)",
+                          description="Write one episode as a rerun recording and print the rerun viewer releases "
+                                      "that open it (the writing rerun-sdk's minor release or the next one).")
     view.add_argument("store", help="path of a pbdata zarr store")
     view.add_argument("--episode", type=int, required=True, help="episode_id to view (`pbdata info STORE` lists them)")
     view.add_argument("--out", help="path of the .rrd recording to write")
@@ -353,7 +355,12 @@ def _run(args: argparse.Namespace) -> int:
         predictor = _predictor(args.model) if args.model else None
         out = record_episode(args.store, args.episode, args.out, spawn=args.spawn, predictor=predictor,
                              window=args.window, k=args.k)
-        print(f"{out}: episode {args.episode}; open it with `rerun {out}`" if out else f"episode {args.episode}: sent to the viewer")
+        if out:  # the file's own header names the SDK that wrote it, which decides the viewers that open it
+            print(f"{out}: episode {args.episode}; open it with {viewer_hint(rrd_version(out), out)}")
+        else:
+            version = sdk_version()
+            print(f"episode {args.episode}: sent to the `rerun` viewer on PATH; rerun-sdk "
+                  f"{'.'.join(map(str, version))} logged it, for {viewers(version)}")
         return 0
     if args.command == "generate":
         mode = "resume" if args.resume else "overwrite" if args.overwrite else "create"

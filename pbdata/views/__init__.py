@@ -5,6 +5,15 @@
 only: rerun is imported inside the functions that log.
 """
 
-from pbdata.views.rerun_view import Predictor, ViewError, WorldMap, record_episode
+from pbdata.views.rerun_view import (
+    Predictor,
+    ViewError,
+    WorldMap,
+    record_episode,
+    rrd_version,
+    sdk_version,
+    viewer_hint,
+    viewers,
+)
 
-__all__ = ["Predictor", "ViewError", "WorldMap", "record_episode"]
+__all__ = ["Predictor", "ViewError", "WorldMap", "record_episode", "rrd_version", "sdk_version", "viewer_hint", "viewers"]

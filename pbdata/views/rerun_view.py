@@ -21,6 +21,9 @@ says what each shows)::
     events                     TextLog: a warning with failure_reason per invalid scoop
     meta                       static AnyValues + TextDocument: material group, source, seed
 
+``rrd_version`` reads which rerun-sdk release wrote a ``.rrd`` from its header and
+``viewer_hint`` names the viewers that open it (that minor release and the next).
+
 Crop images are drawn as seen from above with the heading pointing up: image row 0 is the
 far end of the crop (a = 32) and column 0 its left edge (l = 24), i.e. ``crop[::-1, ::-1]``.
 
@@ -332,6 +335,48 @@ def imagine(view, cols: Mapping[str, np.ndarray], first: int, predictor: Predict
         events[int(record)] = (np.where(known, height, 0.0), known, delta, outcome[0])
         out[int(record)] = (world.height_m.copy(), delta, known, outcome[0])
     return out
+
+
+# ------------------------------------------------------------------------------ versions
+
+RRD_MAGIC = b"RRF2"  # rerun's .rrd stream header: this magic, then the writing SDK's version as u8 major, minor, patch, meta
+
+
+def rrd_version(path) -> tuple[int, int, int]:
+    """(major, minor, patch) of the rerun-sdk that wrote an ``.rrd``, read from its stream header
+    (rerun's crates/store/re_log_encoding/rrd.hexpat: ``RRF2`` then u8 major, minor, patch).
+    Raises ViewError (one line) when the file is missing or is not a rerun recording."""
+    path = Path(path)
+    try:
+        with path.open("rb") as f:
+            head = f.read(8)
+    except OSError as e:
+        raise ViewError(f"{path}: cannot read the recording ({e.strerror}); pass an .rrd written by `pbdata view --out`") from None
+    if len(head) < 8 or head[:4] != RRD_MAGIC:
+        raise ViewError(f"{path}: not a rerun recording (no {RRD_MAGIC.decode()} header); write one with `pbdata view --out FILE.rrd`")
+    return head[4], head[5], head[6]
+
+
+def viewers(version: tuple[int, int, int]) -> str:
+    """The rerun viewers that open a recording written by rerun-sdk ``version``: 'rerun viewer 0.46 or 0.47'.
+
+    A viewer opens recordings of its own minor release and of the previous one (rerun docs,
+    "RRD file backwards compatibility": 0.24 opens 0.23 files), so a 0.M file opens in 0.M and 0.(M+1).
+    """
+    major, minor = int(version[0]), int(version[1])
+    return f"rerun viewer {major}.{minor} or {major}.{minor + 1}"
+
+
+def viewer_hint(version: tuple[int, int, int], path=None) -> str:
+    """``viewers`` and how to get one: 'rerun viewer 0.46 or 0.47 (pip install rerun-sdk==0.46.1,
+    then `rerun e.rrd`)'; the pip line installs the SDK that wrote the file, whose wheel carries the viewer."""
+    exact = ".".join(str(int(v)) for v in version)
+    return f"{viewers(version)} (pip install rerun-sdk=={exact}, then `rerun {path or 'FILE.rrd'}`)"
+
+
+def sdk_version() -> tuple[int, int, int]:
+    """(major, minor, patch) of the installed rerun-sdk, the one ``record_episode`` logs with."""
+    return tuple(int(v) for v in _import_rerun().__version__.split(".")[:3])
 
 
 # ------------------------------------------------------------------------------- logging

@@ -1,13 +1,15 @@
 """`pbdata.views`: world-map registration, colours, errors, and .rrd recordings read back.
 
-Recordings are read back with rerun's own catalog API (``rerun.server.Server`` + a
-DataFusion reader at the pinned rerun-sdk); those tests skip without the ``viz`` extra.
+Recordings are read back with rerun's own reader at the pinned rerun-sdk (``rr.chunk.RrdReader``:
+the file's recording and blueprint stores, their schema, and a DataFusion table per timeline
+from ``ChunkStore.reader``); those tests skip without the ``viz`` extra.
 """
 
 from __future__ import annotations
 
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,7 +18,7 @@ from conftest import HIDDEN, make_episode, make_record
 from pbdata.errors import PbdataError, StoreError
 from pbdata.schema import CROP_SHAPE, OUTCOME_NAMES, CropGrid, Episode
 from pbdata.store import Store
-from pbdata.views import ViewError, WorldMap, record_episode
+from pbdata.views import ViewError, WorldMap, record_episode, rrd_version, sdk_version, viewer_hint, viewers
 from pbdata.views.rerun_view import DEPOSIT_RGB, REMOVAL_RGB, delta_rgba, imagine, terrain_mesh
 
 ENTITIES = {
@@ -41,15 +43,31 @@ def store_path(tmp_path_factory):
 
 
 def read_back(path):
-    """(per-scoop table sorted by scoop, static table) of a recording, via rerun's reader."""
+    """A recording's one data store via rerun's RrdReader: ``steps`` (table on the scoop timeline,
+    sorted by scoop), ``static`` (static table), ``entities`` and ``timelines`` (from its schema)."""
     rr = pytest.importorskip("rerun")
     pytest.importorskip("datafusion")
-    with rr.server.Server(host="127.0.0.1", datasets={"episode": [str(path)]}) as server:
-        dataset = server.client().get_dataset("episode")
-        steps = dataset.reader(index="scoop").to_arrow_table().sort_by("scoop")
-        static = dataset.reader(index=None).to_arrow_table()
-    entities = {c.entity_path for c in rr.recording.load_recording(path).schema().component_columns()}
-    return steps, static, entities
+    reader = rr.chunk.RrdReader(path)
+    (recording,) = reader.recordings()
+    schema = reader.store(store=recording).schema()
+    store = reader.stream(store=recording).collect()
+    steps = store.reader(index="scoop").to_arrow_table().sort_by("scoop")
+    static = store.reader(index=None).to_arrow_table()
+    return SimpleNamespace(steps=steps, static=static, entities=set(schema.entity_paths()),
+                           timelines={c.name for c in schema.index_columns()}, recording=recording)
+
+
+def blueprint_views(path):
+    """Sorted (view class, origin) of the default blueprint stored in a recording."""
+    rr = pytest.importorskip("rerun")
+    reader = rr.chunk.RrdReader(path)
+    (blueprint,) = reader.blueprints()
+    table = reader.stream(store=blueprint).collect().reader(index="blueprint").to_arrow_table()
+    views = []
+    for origin in (c for c in table.schema.names if c.endswith(":ViewBlueprint:space_origin")):
+        kind = origin.replace(":space_origin", ":class_identifier")
+        views += [(k[0], o[0]) for k, o in zip(table.column(kind).to_pylist(), table.column(origin).to_pylist()) if o]
+    return sorted(views)
 
 
 def scalars(steps, column):
@@ -186,35 +204,84 @@ def test_missing_rerun_names_the_extra(store_path, tmp_path, monkeypatch):
 
 
 def test_recording_reads_back_with_entities_and_scoop_steps(store_path, tmp_path):
-    """An episode's .rrd holds every entity, one step per scoop, NaN outcomes skipped, failures logged."""
+    """An episode's .rrd holds one recording with every entity, one step per scoop on the scoop
+    timeline, NaN outcomes skipped, failures logged, static facts, and the default blueprint."""
     pytest.importorskip("rerun")
-    out = record_episode(Store.open(store_path), 0, tmp_path / "e0.rrd")
-    steps, static, entities = read_back(out)
-    assert ENTITIES <= entities and not (MODEL_ENTITIES & entities)
+    store = Store.open(store_path)
+    out = record_episode(store, 0, tmp_path / "e0.rrd")
+    rec = read_back(out)
+    assert rec.recording.recording_id == f"{store.content_hash[:16]}-episode0"
+    assert ENTITIES <= rec.entities and not (MODEL_ENTITIES & rec.entities)
+    assert rec.timelines == {"log_time", "scoop"}
+    steps, static = rec.steps, rec.static
     assert steps.column("scoop").to_pylist() == [1, 2, 3]
     assert steps.column("/world/terrain:Mesh3D:vertex_positions").null_count == 0
-    store = Store.open(store_path)
-    measured_v = store.read("outcome", slice(0, 3))[:, 0]
-    assert scalars(steps, V) == pytest.approx([measured_v[0], None, measured_v[2]])  # invalid scoop 2 skipped
+    measured = store.read("outcome", slice(0, 3))  # (3, 4)
+    assert scalars(steps, V) == pytest.approx([measured[0, 0], None, measured[2, 0]])  # invalid scoop 2 skipped
+    assert scalars(steps, "/outcome/peak_force_kn/measured:Scalars:scalars") == pytest.approx(
+        [measured[0, 1], None, measured[2, 1]])
     assert steps.column("/events:TextLog:text").to_pylist() == [
         ["episode 0: 3 scoops, 1 invalid"], ["scoop 2 invalid: incomplete_retreat; outcomes not measured, excluded from targets"], None]
-    assert static.column("/meta:material_group").to_pylist() == [[1400]]
+    assert static.num_rows == 1 and static.column("/meta:material_group").to_pylist() == [[1400]]
     assert static.column("/meta:source").to_pylist() == [["test"]]
     assert static.column("/meta:scene_seed").to_pylist() == [[0]]
+    assert static.column("/meta:content_hash").to_pylist() == [[store.content_hash]]
+    assert blueprint_views(out) == sorted(
+        [("2D", f"local/{n}") for n in ("pre_height_m", "post_height_m", "delta_h_m", "valid")]
+        + [("3D", "world"), ("TextDocument", "meta"), ("TextLog", "events")]
+        + [("TimeSeries", f"outcome/{n}") for n in OUTCOME_NAMES])
 
 
 def test_predictor_adds_predicted_and_imagined_entities(store_path, tmp_path):
-    """With a predictor the recording adds predicted dH, outcomes and the imagined rollout."""
+    """With a predictor the recording adds predicted dH, outcomes, the imagined rollout and their views."""
     pytest.importorskip("rerun")
     predictor = ConstantPredictor()
     out = record_episode(store_path, 1, tmp_path / "e1.rrd", predictor=predictor)
-    steps, _, entities = read_back(out)
-    assert (ENTITIES | MODEL_ENTITIES) <= entities
-    assert steps.column("scoop").to_pylist() == [1, 2]
-    assert scalars(steps, "/outcome/peak_force_kn/predicted:Scalars:scalars") == [2.0, 2.0]
-    assert scalars(steps, "/outcome/failure_volume_m3/imagined:Scalars:scalars") == [4.0, 4.0]
+    rec = read_back(out)
+    assert (ENTITIES | MODEL_ENTITIES) <= rec.entities
+    assert rec.steps.column("scoop").to_pylist() == [1, 2]
+    assert scalars(rec.steps, "/outcome/peak_force_kn/predicted:Scalars:scalars") == [2.0, 2.0]
+    assert scalars(rec.steps, "/outcome/failure_volume_m3/imagined:Scalars:scalars") == [4.0, 4.0]
+    assert rec.steps.column("/imagined/terrain:Mesh3D:vertex_positions").null_count == 0
+    assert {("2D", "local/delta_h_predicted_m"), ("2D", "local/delta_h_imagined_m"), ("3D", "imagined")} <= set(
+        blueprint_views(out))
     assert {"height_m", "valid", "action", "hist_height_m", "target_delta_m"} <= set(predictor.batches[0])
     assert predictor.batches[0]["episode_id"].tolist() == [1, 1]  # one measured batch of both scoops
+
+
+def test_viewer_versions_follow_the_writing_release():
+    """A 0.M recording opens in viewer 0.M and 0.(M+1); the pip line pins the exact writing SDK."""
+    assert viewers((0, 46, 1)) == "rerun viewer 0.46 or 0.47"
+    assert viewer_hint((0, 46, 1), "e.rrd") == "rerun viewer 0.46 or 0.47 (pip install rerun-sdk==0.46.1, then `rerun e.rrd`)"
+
+
+def test_rrd_version_of_a_non_recording_is_a_one_line_error(tmp_path):
+    """A file without the RRF2 header, or no file, names the path and how to write a recording."""
+    (tmp_path / "x.rrd").write_bytes(b"PK\x03\x04 not a recording")
+    for path, words in ((tmp_path / "x.rrd", "not a rerun recording"), (tmp_path / "none.rrd", "cannot read")):
+        with pytest.raises(ViewError) as e:
+            rrd_version(path)
+        assert "\n" not in str(e.value) and words in str(e.value) and str(path) in str(e.value)
+
+
+def test_view_cli_states_the_viewer_that_opens_the_file(store_path, tmp_path, capsys, monkeypatch):
+    """`pbdata view --out` names the SDK release in the file's header and the viewers that open it;
+    --spawn alone names the viewers the installed SDK streams to."""
+    rr = pytest.importorskip("rerun")
+    from pbdata import cli
+
+    out = tmp_path / "c.rrd"
+    assert cli.main(["view", str(store_path), "--episode", "0", "--out", str(out)]) == 0
+    major, minor, patch = (int(v) for v in rr.__version__.split(".")[:3])
+    assert rrd_version(out) == sdk_version() == (major, minor, patch)
+    assert capsys.readouterr().out.strip() == (
+        f"{out}: episode 0; open it with rerun viewer {major}.{minor} or {major}.{minor + 1} "
+        f"(pip install rerun-sdk=={major}.{minor}.{patch}, then `rerun {out}`)")
+    monkeypatch.setattr(cli, "record_episode", lambda *a, **k: None)  # a viewer window needs a display
+    assert cli.main(["view", str(store_path), "--episode", "0", "--spawn"]) == 0
+    assert capsys.readouterr().out.strip() == (
+        f"episode 0: sent to the `rerun` viewer on PATH; rerun-sdk {major}.{minor}.{patch} logged it, "
+        f"for rerun viewer {major}.{minor} or {major}.{minor + 1}")
 
 
 def test_spawn_without_display_warns_and_still_writes(store_path, tmp_path, monkeypatch):
@@ -239,9 +306,9 @@ def test_view_model_checkpoint_adds_predictions_through_the_cli(store_path, tmp_
     ckpt = save_checkpoint(tmp_path / "pb" / "model.pt", build_model("pilebelief"))
     out = tmp_path / "m.rrd"
     assert main(["view", str(store_path), "--episode", "1", "--model", str(ckpt), "--out", str(out)]) == 0
-    steps, _, entities = read_back(out)
-    assert (ENTITIES | MODEL_ENTITIES) <= entities
-    assert steps.column("scoop").to_pylist() == [1, 2]
+    rec = read_back(out)
+    assert (ENTITIES | MODEL_ENTITIES) <= rec.entities
+    assert rec.steps.column("scoop").to_pylist() == [1, 2]
     capsys.readouterr()
     foreign = tmp_path / "foreign.pt"
     foreign.write_bytes(b"not a checkpoint")
