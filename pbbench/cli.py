@@ -13,6 +13,7 @@ from pbbench import runner, tables
 from pbbench.context import RunContext, check_device
 from pbbench.errors import PbbenchError, RunError
 from pbbench.train import measure_data_speed, measure_train_speed
+from pbdata import ops_perf
 from pbdata.errors import PbdataError
 from pbdata.generators import mpm
 from pbdata.generators.minislope import perf as minislope_perf
@@ -55,6 +56,8 @@ def _parser() -> argparse.ArgumentParser:
     perf.add_argument("--scenes", type=_positive, default=None,
                       help="mpm only: segments simulated together in one Newton model, in lockstep (default 1; "
                            "the scale's segments from the first on)")
+    perf.add_argument("--records", type=_positive, default=8192,
+                      help="data only: records of the store select, merge, export and stats are timed on (default 8192)")
     perf.add_argument("--device", default=None,
                       help="minislope only: also time the torch batched relaxation on this device (e.g. cuda)")
     return p
@@ -120,7 +123,8 @@ def _perf(args: argparse.Namespace) -> int:
     elif args.target == "scans":
         result = scans_perf.measure(seconds=args.seconds)
     elif args.target == "data":  # the smoke tiles panel, generated under runs/ on first use
-        result = measure_data_speed(RunContext(progress=False).store("tiles").path, seconds=args.seconds)
+        tiles = RunContext(progress=False).store("tiles").path
+        result = {**measure_data_speed(tiles, seconds=args.seconds), **ops_perf.measure(tiles, args.records)}
     else:
         result = measure_train_speed(seconds=args.seconds)
     if args.json:
