@@ -42,6 +42,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="same as --store mpm=PATH (default data/mpm.zarr at paper scale)")
     run.add_argument("--data-seed", type=_non_negative, default=0,
                      help="seed of the MiniSlope panels generated under runs/ (default 0; not 0: results go under runs/)")
+    run.add_argument("--models", metavar="A,B,...", type=_models_flag, default=None,
+                     help="table1 only: models to train and score, built-in names or plug-ins of other installed packages "
+                          "(entry point group pilebelief.models: NAME or module:Class; docs/models.md); results go under runs/")
     run.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
     perf = sub.add_parser("perf", help="measure throughput; ratios are to ceilings measured in the same run")
@@ -74,6 +77,13 @@ def _store_flag(text: str) -> tuple[str, Path]:
     return name, Path(path)
 
 
+def _models_flag(text: str) -> tuple[str, ...]:
+    names = tuple(n.strip() for n in text.split(","))
+    if not all(names):
+        raise argparse.ArgumentTypeError(f"expected comma-separated model names (e.g. local,pilebelief), got {text!r}")
+    return names
+
+
 def _positive(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -99,7 +109,7 @@ def _run(args: argparse.Namespace) -> int:
     command = "pbbench " + " ".join(args.argv)  # the exact command, for provenance
     for path in runner.run(args.name, scale=args.scale, seeds=args.seeds, device=args.device,
                            progress=not args.no_progress, command=command, jobs=args.jobs,
-                           data_dir=args.data, stores=stores, data_seed=args.data_seed):
+                           data_dir=args.data, stores=stores, data_seed=args.data_seed, models=args.models):
         print(path)
     return 0
 

@@ -20,6 +20,7 @@ import numpy as np
 
 from pbbench.errors import RunError
 from pbbench.leaderboard import REPO, RUNS, output_dir
+from pbbench.models import canonical_name
 from pbbench.protocols import require_store
 from pbbench.scales import run_scale
 from pbbench.train import TrainConfig, key_of, load_or_train
@@ -81,6 +82,9 @@ class RunContext:
     (`--data DIR`); none is generated: a missing one is an error."""
     store_paths: Mapping[str, Path] = dataclasses.field(default_factory=dict)
     """The user's stores one by one, name -> path (`--store NAME=PATH`, `--mpm-store`); before ``data_dir``."""
+    models: Sequence[str] | None = None
+    """table1's models (`--models`), built-in names or plug-ins (``pbbench.models.plugins``); None: the paper's
+    four. Given, the tables go under ``<root>/<scale>/models/<names>/``, never to leaderboards/."""
 
     def __post_init__(self) -> None:
         self.scale = Scale.parse(self.scale)
@@ -92,6 +96,10 @@ class RunContext:
         if unknown:
             raise RunError(f"--store {unknown[0]}=...: no table reads a store of that name; names: {', '.join(STORE_NAMES)}")
         self.store_paths = {k: Path(v) for k, v in self.store_paths.items()}
+        if self.models is not None:  # entry-point names from here on (one-line error for an unknown one)
+            self.models = tuple(canonical_name(m) for m in self.models)
+            if not self.models or len(set(self.models)) != len(self.models):
+                raise RunError(f"--models: name each model once, got {','.join(self.models) or 'none'}")
         if self.data_dir is not None and not self.data_dir.is_dir():
             raise RunError(f"--data {self.data_dir}: no such folder; pass a folder holding <panel>.zarr stores "
                            "(e.g. made by `pbdata generate minislope --panel tiles --out DIR/tiles.zarr`)")
@@ -103,7 +111,10 @@ class RunContext:
 
     def output_dir(self) -> Path:
         """Where this run's leaderboards, figures and reports go: leaderboards/ for a paper-scale run on the
-        reference panels (data seed 0, no user store), else ``<root>/<scale>/``."""
+        reference panels (data seed 0, no user store) of the paper's models, else ``<root>/<scale>/``
+        (``<root>/<scale>/models/<a+b>/`` for a `--models` selection, which is never a paper table)."""
+        if self.models is not None:
+            return self.root / self.scale / "models" / "+".join(self.models)
         if self.root == RUNS and not self.user_data:
             return output_dir(self.scale)
         return self.root / self.scale

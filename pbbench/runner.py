@@ -16,6 +16,7 @@ from pathlib import Path
 from pbbench import claims, figures
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
+from pbbench.errors import RunError
 from pbbench.scales import run_scale
 from pbbench.tables import FIGURES, MINISLOPE_NAMES, SIGNAL_PANELS, TABLES
 from pbdata.generators.minislope import signal as sig
@@ -65,7 +66,7 @@ def _job(task: tuple) -> tuple[str, int, float]:
     group, seed, spec = task
     t0 = time.time()
     ctx = RunContext(**(spec | {"seeds": (seed,), "progress": False}))
-    for n in JOB_GROUPS[group][0]:
+    for n in JOB_GROUPS[group][0] if ctx.models is None else ("table1",):  # `--models` is table1's only
         TABLES[n](ctx)
     return group, seed, time.time() - t0
 
@@ -90,12 +91,13 @@ def _parallel(names: Sequence[str], ctx: RunContext, jobs: int) -> dict:
 
 def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str = "cpu", progress: bool = True,
         command: str | None = None, root: Path | None = None, jobs: int = 1, data_dir: Path | None = None,
-        stores: Mapping[str, Path] | None = None, data_seed: int = 0) -> list[Path]:
+        stores: Mapping[str, Path] | None = None, data_seed: int = 0,
+        models: Sequence[str] | None = None) -> list[Path]:
     """Run one table (or ``all``) and write its leaderboard; return the written paths.
 
     data_dir / stores: the user's stores (``RunContext.data_dir`` / ``store_paths``); with them, or a
     data seed other than 0, the tables are not the reference panels' and go under ``runs/``, never
-    to ``leaderboards/``.
+    to ``leaderboards/``. models: table1's models (``RunContext.models``; built-in or plug-in names).
 
     jobs > 1 trains and evaluates the (group, seed) tasks of ``JOB_GROUPS`` in that many
     processes first; the tables are then assembled from the caches, and their provenance
@@ -103,10 +105,12 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
     """
     # `all` is the MiniSlope set; the MPM tables need the GPU collection and table5 scan data: they run by name
     names: Sequence[str] = ("signal",) + MINISLOPE_NAMES + FIGURES + ("claims",) if name == "all" else (name,)
+    if models is not None and name != "table1":
+        raise RunError(f"--models applies to table1 only (the other tables score fixed models); drop it for {name}")
     n_seeds = seeds if seeds is not None else run_scale(scale).seeds
     kw = {"root": root} if root is not None else {}
     ctx = RunContext(scale=scale, seeds=tuple(range(n_seeds)), device=device, progress=progress, data_dir=data_dir,
-                     store_paths=dict(stores or {}), data_seed=data_seed, **kw)
+                     store_paths=dict(stores or {}), data_seed=data_seed, models=models, **kw)
     commit = lb.git_commit()  # the code that does the work, not whatever HEAD is when it ends
     t_start = time.time()
     workers = _parallel(names, ctx, jobs) if jobs > 1 else None
@@ -127,7 +131,7 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
                              meta["datasets"], meta.get("config", {"train": ctx.train_config(0).to_dict(), "scale": scale}),
                              ctx.seeds, device, time.time() - t0, scale, title=meta["title"], commit=commit)
         prov["invocation_wall_time_s"] = round(time.time() - t_start, 2)
-        for extra in ("mpm_collection", "real_data"):
+        for extra in ("mpm_collection", "real_data", "plugins"):
             if extra in meta:
                 prov[extra] = meta[extra]
         if workers is not None:

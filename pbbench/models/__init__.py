@@ -17,6 +17,10 @@ Modules, each importing only those above it::
     world_model   WorldModel verbs, LocalModel, HistoryModel, rollout
     pilebelief    PileBelief; ablation: the information-ablation super-network
     synthetic     random tensor batches with TransitionView's keys (timing and tests)
+    plugins       models of other installed packages (entry-point group ``pilebelief.models``)
+
+Names outside ``MODELS`` are looked up among the plug-ins (``plugins.find``): an entry-point name or
+value; ``canonical_name`` turns either into the entry-point name every config, checkpoint and table uses.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from collections.abc import Mapping
 from typing import Any
 
 from pbbench.errors import ConfigError
+from pbbench.models import plugins
 from pbbench.models.local import LocalConfig, LocalOutput, LocalPrior
 from pbbench.models.types import Belief, Event, Obs, Prediction, events_from_batch, obs_from_batch
 from pbbench.models.world_model import LocalModel, WorldModel, rollout
@@ -44,14 +49,38 @@ HISTORY_MODELS = ("pilebelief", "convgru", "transformer")
 __all__ = [
     "MODELS", "HISTORY_MODELS", "Belief", "Event", "Obs", "Prediction", "WorldModel", "LocalModel",
     "LocalConfig", "LocalOutput", "LocalPrior", "build_model", "model_class", "parameter_counts",
+    "canonical_name", "is_plugin", "plugin_identity",
     "events_from_batch", "obs_from_batch", "rollout",
 ]  # fmt: skip
 
 
+def canonical_name(spec: str) -> str:
+    """``spec`` itself for a built-in model, else the entry-point name of the plug-in it names
+    (its name or its "module:Class" value), imported and checked; ConfigError when it names neither,
+    fails to import or does not implement the interface (``plugins.load``)."""
+    if not isinstance(spec, str) or not spec:
+        raise ConfigError(f"models: a model name is a non-empty string, got {spec!r}")
+    if spec in MODELS:
+        return spec
+    plugin = plugins.find(spec, tuple(MODELS))
+    plugins.load(plugin)  # import and check it now, before any data or training
+    return plugin.name
+
+
+def is_plugin(name: str) -> bool:
+    """Whether ``name`` is not a built-in model (then a plug-in, once ``canonical_name`` accepted it)."""
+    return name not in MODELS
+
+
+def plugin_identity(name: str) -> dict[str, str]:
+    """Distribution, version, class and module hash of plug-in ``name`` (what its cache keys hold)."""
+    return plugins.find(name, tuple(MODELS)).identity()
+
+
 def model_class(name: str) -> type[WorldModel]:
-    """The class registered under ``name``."""
+    """The class registered under ``name``: a built-in model, else a plug-in (imported and checked)."""
     if name not in MODELS:
-        raise ConfigError(f"unknown model {name!r}; known: {sorted(MODELS)}")
+        return plugins.load(plugins.find(name, tuple(MODELS)))
     module, cls = MODELS[name].split(":")
     return getattr(importlib.import_module(module), cls)
 
@@ -69,7 +98,10 @@ def build_model(name: str, prior: LocalPrior | None = None, config: Mapping[str,
         prior = LocalPrior(cfg if isinstance(cfg, LocalConfig) else None)
     elif copy_prior:
         prior = copy.deepcopy(prior)
-    return cls(prior, cfg)
+    model = cls(prior, cfg)
+    if is_plugin(name):  # checkpoints and tables name a plug-in by its entry point, whatever its class says
+        model.name = plugins.find(name, tuple(MODELS)).name
+    return model
 
 
 def parameter_counts(names: tuple[str, ...] = tuple(MODELS)) -> dict[str, dict[str, int]]:

@@ -9,6 +9,7 @@ import numpy as np
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
 from pbbench.data import to_torch
+from pbbench.models import is_plugin, plugin_identity
 from pbbench.models.ablation import ARM_LABELS, ARMS
 from pbbench.protocols import ablation, decision, onestep, persistence, rollout
 from pbbench.protocols import interventions as iv
@@ -30,14 +31,21 @@ WITHIN_GROUP_KEY = "within-group-v1"
 def table1(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     """Matched-history comparison: J1 on the tiles panel, J1:5 on the rollout panel, regret on
     the decision panel, models trained on the tiles training split (App. C.2); on the tiles
-    targets also the within-group R^2 of V, F, dH and J_within (``onestep.within_group_scores``)."""
+    targets also the within-group R^2 of V, F, dH and J_within (``onestep.within_group_scores``).
+
+    The paper's four models, or ``ctx.models`` (`--models`: built-in names and plug-ins, trained with
+    the same config and scored by the same protocols; a plug-in's identity joins its cache keys)."""
     keys = ("J1", "J1:5", "regret", "top1", "pairwise", *onestep.WITHIN_GROUP_METRICS)
-    values = {m: {k: [] for k in keys} for m in MODELS}
+    names = MODELS if ctx.models is None else tuple(ctx.models)
+    plugins = {n: plugin_identity(n) for n in names if is_plugin(n)}
+    # the local prior trains first in every selection (the history models correct it)
+    selection = {} if ctx.models is None else {"models": ("local", *(n for n in names if n != "local"))}
+    values = {m: {k: [] for k in keys} for m in names}
     val = ctx.transitions("tiles", "val", window="recent")
     dec = {s: ctx.transitions("decision", s, window="recent") for s in ("train", "calibration", "val")}
     for seed in ctx.seeds:
-        models = ctx.trained("tiles", "train", seed, window="recent")
-        for name in MODELS:
+        models = ctx.trained("tiles", "train", seed, window="recent", **selection)
+        for name in names:
             m = models[name]
 
             def compute(m=m, seed=seed):
@@ -48,14 +56,16 @@ def table1(ctx: RunContext) -> tuple[list[lb.Row], dict]:
                 within = {k: one[k] for k in onestep.WITHIN_GROUP_METRICS}
                 return {"J1": one["J"], "J1:5": roll["J_1:h"][-1], **dsc, **within}
 
+            identity = [plugins[name]] if name in plugins else []  # none for built-ins: their keys stay
             r = ctx.cached("table1", [name, seed, ctx.store("tiles").content_hash, ctx.store("rollout").content_hash,
-                                      ctx.store("decision").content_hash, ctx.scale, WITHIN_GROUP_KEY], compute)
+                                      ctx.store("decision").content_hash, ctx.scale, WITHIN_GROUP_KEY, *identity],
+                           compute)
             for k in values[name]:
                 values[name][k].append(r[k])
     rows = []
-    for name in MODELS:
-        paper = PAPER_TABLE1[name]
-        label = MODEL_LABELS[name]
+    for name in names:
+        paper = PAPER_TABLE1.get(name, (None, None, None))  # a plug-in has no paper value
+        label = MODEL_LABELS.get(name, name)
         rows += [lb.Row(label, "J1", values[name]["J1"], paper[0]),
                  lb.Row(label, "J1:5", values[name]["J1:5"], paper[1]),
                  lb.Row(label, "regret", values[name]["regret"], paper[2]),
@@ -63,7 +73,12 @@ def table1(ctx: RunContext) -> tuple[list[lb.Row], dict]:
                  lb.Row(label, "pairwise", values[name]["pairwise"])]
         rows += [lb.Row(label, k, values[name][k], note=onestep.WITHIN_GROUP_NOTE) for k in onestep.WITHIN_GROUP_METRICS]
     datasets = {p: ctx.store(p).content_hash for p in ("tiles", "rollout", "decision")}
-    return rows, {"datasets": datasets, "title": "Matched-history model comparison (paper Table 1)"}
+    meta = {"datasets": datasets, "title": "Matched-history model comparison (paper Table 1)"}
+    if ctx.models is not None:  # the config that trained these models, and the plug-ins' packages
+        cfg = ctx.train_config(0, **selection)
+        meta |= {"config": {"train": cfg.to_dict(), "scale": ctx.scale}, "plugins": plugins,
+                 "title": f"Matched-history model comparison (paper Table 1), models {', '.join(names)}"}
+    return rows, meta
 
 
 PAPER_TABLE2 = {  # H mm, V m3, F kN, q m3, R m3, J (paper Table 2)

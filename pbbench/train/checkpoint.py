@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from pbbench.models import HISTORY_MODELS, LocalPrior, WorldModel, build_model
+from pbbench.models import LocalPrior, WorldModel, build_model
 from pbbench.models.local import LocalConfig
 from pbbench.train.config import TrainConfig
 
@@ -56,6 +56,6 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
     prior = LocalPrior(LocalConfig.from_dict(payload["prior_config"]))
     model = build_model(payload["model"], prior, payload["model_config"], copy_prior=False)
     model.load_state_dict(payload["state_dict"], strict=True)
-    if payload["model"] in HISTORY_MODELS:
+    if payload["model"] != "local":  # history models, built-in or plug-in, wrap a frozen prior
         model.freeze_prior()
     return model.to(device).eval(), payload

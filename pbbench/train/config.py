@@ -1,8 +1,8 @@
 """The training config, its cache key and the seeds (paper App. A.3 budgets as defaults).
 
 ``TrainConfig`` is saved inside every checkpoint and hashed into every checkpoint and
-result cache key (``key_dict``); ``derive_seed`` turns its one seed into the seed of each
-initialisation and batch order.
+result cache key (``key_dict``; a plug-in model adds its package identity there);
+``derive_seed`` turns its one seed into the seed of each initialisation and batch order.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import torch
 import pbbench
 from pbbench.config import Config
 from pbbench.errors import ConfigError
-from pbbench.models import MODELS, LocalPrior, WorldModel, build_model
+from pbbench.models import MODELS, LocalPrior, WorldModel, build_model, canonical_name, is_plugin, plugin_identity
 
 OUTCOME_NORMS = ("train", "joint", "fixed")
 
@@ -38,9 +38,11 @@ class TrainConfig(Config):
     deterministic: bool = True
     """Ask torch for deterministic algorithms (``torch.use_deterministic_algorithms``)."""
     models: tuple[str, ...] = tuple(MODELS)
-    """Models to train; history models need "local" (their frozen prior) trained first."""
+    """Models to train; history models need "local" (their frozen prior) trained first. Besides the
+    built-in names, a plug-in's entry-point name or "module:Class" value (``pbbench.models.plugins``),
+    kept as its entry-point name."""
     model_configs: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
-    """Per-model config overrides, e.g. {"pilebelief": {"recursive": True}}."""
+    """Per-model config overrides, e.g. {"pilebelief": {"recursive": True}}; keys as in ``models``."""
     outcome_norm: str = "train"
     """Outcome normalisation: "train" (training-split mean/std), "joint" (J scales c, mean 0) or
     "fixed" (``outcome_scales``, mean 0; the MPM protocol's MAE scales)."""
@@ -80,12 +82,17 @@ class TrainConfig(Config):
     """Print a line every this many epochs (0: quiet)."""
 
     def __post_init__(self) -> None:
-        unknown = [m for m in self.models if m not in MODELS]
-        if unknown:
-            raise ConfigError(f"models must be among {sorted(MODELS)}, got {unknown}")
-        bad = set(self.model_configs) - set(MODELS)
-        if bad:
-            raise ConfigError(f"model_configs keys must be model names, got {sorted(bad)}")
+        names = tuple(canonical_name(m) for m in self.models)  # built-in names map to themselves
+        if names != tuple(self.models):
+            object.__setattr__(self, "models", names)
+        if len(set(names)) != len(names):
+            raise ConfigError(f"models: each model once, got {list(names)}")
+        try:
+            configs = {canonical_name(k): v for k, v in self.model_configs.items()}
+        except ConfigError as e:
+            raise ConfigError(f"model_configs keys must be model names: {e}") from None
+        if set(configs) != set(self.model_configs):
+            object.__setattr__(self, "model_configs", configs)
         if self.outcome_norm not in OUTCOME_NORMS:
             raise ConfigError(f"outcome_norm must be one of {OUTCOME_NORMS}, got {self.outcome_norm!r}")
         for name in ("local_epochs", "residual_epochs", "rollout_epochs", "num_threads", "log_every"):
@@ -116,6 +123,9 @@ class TrainConfig(Config):
         for name in KEY_OPTIONAL_FIELDS:
             if d[name] == _DEFAULTS[name]:
                 del d[name]
+        plugins = {m: plugin_identity(m) for m in self.models if is_plugin(m)}
+        if plugins:  # only then: the keys of built-in model sets stay the ones their caches hold
+            d["plugins"] = plugins
         return d
 
 

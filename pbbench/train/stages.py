@@ -24,7 +24,6 @@ import numpy as np
 import torch
 
 from pbbench.models import (
-    HISTORY_MODELS,
     Belief,
     Event,
     LocalModel,
@@ -271,7 +270,7 @@ def train_models(cfg: TrainConfig, train: TransitionView | TensorData,
     models: dict[str, WorldModel] = {"local": local}
     logs = {"local": hist}
     for name in cfg.models:
-        if name in HISTORY_MODELS:
+        if name != "local":  # every other model, built-in or plug-in, corrects the frozen prior
             models[name], logs[name] = train_history(name, local.prior, data, cfg)
     if out_dir is not None:
         for name in cfg.models:
