@@ -105,8 +105,8 @@ def find(spec: str, builtin: tuple[str, ...] = ()) -> Plugin:
     hits = [p for p in plugins if spec in (p.name, p.target)]
     if not hits:
         names = ", ".join(p.name for p in plugins) or "none"
-        raise ConfigError(f"models: {spec!r} is neither a built-in model ({', '.join(builtin)}) nor an entry point of "
-                          f"group {GROUP!r} (installed: {names}); {HOW_TO_REGISTER}")
+        raise ConfigError(f"models: unknown model {spec!r}: neither a built-in model ({', '.join(builtin)}) nor an entry "
+                          f"point of group {GROUP!r} (installed: {names}); {HOW_TO_REGISTER}")
     if len({(p.name, p.target) for p in hits}) > 1 or len({p.distribution for p in hits}) > 1:
         found = "; ".join(f"{p.name} = {p.target} ({p.distribution} {p.version})" for p in hits)
         raise ConfigError(f"models: {spec!r} matches several {GROUP} entry points ({found}); uninstall or rename one")
@@ -136,7 +136,7 @@ def _load(name: str, target: str, distribution: str, version: str) -> type[World
     except Exception as e:  # any import-time failure of foreign code: name it in one line
         msg = str(e).strip().splitlines()[0] if str(e).strip() else ""
         raise ConfigError(f"{where}: the entry point fails to import ({type(e).__name__}: {msg}); fix or reinstall "
-                          f"{distribution}") from None
+                          f"{distribution} (`python -c 'import {module}'` shows the traceback)") from None
     if not (isinstance(obj, type) and issubclass(obj, WorldModel)):
         raise ConfigError(f"{where}: not a pbbench.models.world_model.WorldModel subclass; subclass "
                           "pbbench.models.plugins.HistoryWindowModel (docs/models.md)")

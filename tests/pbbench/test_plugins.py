@@ -62,7 +62,12 @@ def test_table1_trains_and_scores_a_plugin_end_to_end(example_site, tmp_path_fac
     """`pbbench run table1 --scale smoke --models local,histmean` in a fresh process: the plug-in's rows sit
     beside Local's under runs/<scale>/models/local+histmean/ (leaderboards/ untouched), the provenance names
     its package, and its checkpoint reloads as the example class."""
-    root = tmp_path_factory.getbasetemp() / "bench"  # test_runner.py's root: the smoke panels are made once
+    # the smoke panels of test_runner.py's root, made once per session; checkpoints and results apart from its
+    root = tmp_path_factory.getbasetemp() / "plugin-bench"
+    shared = tmp_path_factory.getbasetemp() / "bench" / "data"
+    shared.mkdir(parents=True, exist_ok=True)
+    root.mkdir()
+    (root / "data").symlink_to(shared)
     before = sorted(p.name for p in lb.LEADERBOARDS.glob("*")) if lb.LEADERBOARDS.exists() else []
     env = os.environ | {"PBBENCH_RUNS": str(root),
                         "PYTHONPATH": os.pathsep.join([str(example_site), str(REPO), os.environ.get("PYTHONPATH", "")])}
@@ -133,8 +138,8 @@ def test_plugin_keeps_the_shared_verbs(on_path, tmp_path):
 
 
 @pytest.mark.parametrize("entry, value, message", [
-    ("nosuch", None, "'nosuch' is neither a built-in model (local, pilebelief, convgru, transformer) nor an entry "
-                     "point of group 'pilebelief.models'"),
+    ("nosuch", None, "unknown model 'nosuch': neither a built-in model (local, pilebelief, convgru, transformer) nor "
+                     "an entry point of group 'pilebelief.models'"),
     ("broken", "no_such_module_xyz:Model", "model 'broken' (no_such_module_xyz:Model, bad-models 1.0): the entry point "
                                            "fails to import (ModuleNotFoundError: No module named 'no_such_module_xyz')"),
     ("decoder", "json:JSONDecoder", "model 'decoder' (json:JSONDecoder, bad-models 1.0): not a "
@@ -172,7 +177,7 @@ def test_cli_models_flag_errors_are_one_line(capsys):
     """`--models` with an unknown name, or on a table other than table1, is exit 2 with one line."""
     assert cli.main(["run", "table1", "--models", "local,nosuch", "--no-progress"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "'nosuch' is neither a built-in model" in err[0]
+    assert len(err) == 1 and "unknown model 'nosuch': neither a built-in model" in err[0]
     assert cli.main(["run", "table2", "--models", "local", "--no-progress"]) == 2
     assert capsys.readouterr().err.strip() == ("pbbench: error: --models applies to table1 only (the other tables "
                                                "score fixed models); drop it for table2")
