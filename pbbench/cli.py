@@ -1,4 +1,5 @@
-"""`pbbench` command line: run (paper tables and figures), perf (throughput vs limits)."""
+"""`pbbench` command line: run (paper tables and figures), perf (throughput vs limits), export-targets /
+score / export-predictions (outside models, ``pbbench.score``)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import sys
 from pathlib import Path
 
 import pbbench
-from pbbench import runner, tables
+from pbbench import runner, score, tables
 from pbbench.context import RunContext, check_device
 from pbbench.errors import PbbenchError, RunError
 from pbbench.train import measure_data_speed, measure_train_speed
@@ -57,6 +58,7 @@ def _parser() -> argparse.ArgumentParser:
                            "the scale's segments from the first on)")
     perf.add_argument("--device", default=None,
                       help="minislope only: also time the torch batched relaxation on this device (e.g. cuda)")
+    score.register(sub)  # export-targets, score, export-predictions
     return p
 
 
@@ -144,6 +146,8 @@ def main(argv: list[str] | None = None) -> int:
             return _perf(args)
         if args.command == "run":
             return _run(args)
+        if hasattr(args, "handler"):
+            return args.handler(args)
     except (PbbenchError, PbdataError) as e:
         print(f"pbbench: error: {e}", file=sys.stderr)
         return 2

@@ -27,7 +27,7 @@ LAYERS = [
     ("pbbench.train",),
     ("pbbench.protocols",),
     ("pbbench.leaderboard", "pbbench.claims", "pbbench.figures", "pbbench.predictors", "pbbench.context",
-     "pbbench.tables"),
+     "pbbench.tables", "pbbench.predictions", "pbbench.score"),
     ("pbbench.runner", "pbbench.cli"),
 ]
 FORBIDDEN = {  # beyond the layer order: who must never import what
