@@ -138,9 +138,9 @@ def target_inputs(ctx: RunContext, ts: TargetSet) -> dict[str, np.ndarray]:
     if ts.protocol == "rollout":
         rows, measured = rollout_records(ctx)
         view = TransitionView(store, rows.ravel(), window="none")
-        b = view.batch(np.arange(len(view)))
-        if len(view) != rows.size:
+        if len(view) != rows.size:  # an invalid step would shift every later episode's rows
             raise DataError(f"{store.path}: a rollout step is an invalid record; regenerate the rollout panel")
+        b = view.batch(np.arange(len(view)))
         e, s = rows.shape
         out = {"record": rows[:, 0], "step_record": rows, "height_m": b["height_m"].reshape(e, s, *CROP_SHAPE)[:, 0],
                "valid": b["valid"].reshape(e, s, *CROP_SHAPE)[:, 0],
@@ -212,6 +212,8 @@ def write_predictions(path: Path, sets: Mapping[str, Mapping[str, np.ndarray]], 
     path = Path(path)
     if path.suffix != ".npz":
         raise DataError(f"{path}: a prediction file ends in .npz")
+    if path.exists():
+        raise DataError(f"{path}: already exists; pass a new file name")
     arrays = {"format": np.array(PREDICTIONS_FORMAT), "model": np.array(model)}
     for name, fields in sets.items():
         arrays |= {f"{name}/{k}": np.asarray(v) for k, v in fields.items()}
@@ -276,18 +278,19 @@ def check_keys(path: Path, ts: TargetSet, pred: Mapping[str, np.ndarray], want_h
         if r in seen:
             raise DataError(f"{where}: key {_key(want_hash, r)} appears twice; one row per target")
         seen.add(r)
-    targets = set(np.asarray(want_records).ravel().tolist())
+    want = np.asarray(want_records).ravel()
+    targets = set(want.tolist())
     for r in rec.tolist():
         if r not in targets:
             raise DataError(f"{where}: key {_key(want_hash, r)} is not a target of {ts.name}; predict the exported rows only")
-    for r in np.asarray(want_records).ravel().tolist():
+    for r in want.tolist():
         if r not in seen:
             raise DataError(f"{where}: key {_key(want_hash, r)} is missing; predict every exported row")
-    order = np.flatnonzero(rec != np.asarray(want_records).ravel())
+    order = np.flatnonzero(rec != want)  # same keys, once each: only the order can differ now
     if order.size:
         i = order[0]
         raise DataError(f"{where}: key {_key(want_hash, rec[i])} is out of order at row {i} (the targets have "
-                        f"record {int(np.asarray(want_records).ravel()[i])} there); write rows in the exported order")
+                        f"record {int(want[i])} there); write rows in the exported order")
     for field, (shape, _) in PREDICTION_FIELDS[ts.protocol].items():
         if field not in pred:
             raise DataError(f"{where}: no {ts.name}/{field} {list(shape)} per row; see docs/predictions.md")

@@ -260,13 +260,24 @@ def export_predictions(table: str, targets: Path, model_name: str, seed: int, ou
 # --------------------------------------------------------------------- CLI
 def _context(args: argparse.Namespace) -> RunContext:
     check_device(args.device)  # before any data is generated
-    return RunContext(scale=args.scale, data_seed=args.data_seed, device=args.device, progress=not args.no_progress)
+    return RunContext(scale=args.scale, data_seed=args.data_seed, device=args.device, progress=not args.no_progress,
+                      data_dir=args.data, store_paths=dict(args.store))
+
+
+def _store_flag(text: str) -> tuple[str, Path]:
+    name, sep, path = text.partition("=")
+    if not sep or not name or not path:
+        raise argparse.ArgumentTypeError(f"expected NAME=PATH (e.g. tiles=data/tiles.zarr), got {text!r}")
+    return name, Path(path)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scale", choices=Scale.choices(), default=Scale.SMOKE.value, help="smoke | paper | large")
     p.add_argument("--data-seed", type=int, default=0, help="seed of the MiniSlope panels (as `pbbench run`)")
     p.add_argument("--device", default="cpu", help="torch device")
+    p.add_argument("--data", metavar="DIR", type=Path, help="a folder of your <panel>.zarr stores (as `pbbench run`)")
+    p.add_argument("--store", metavar="NAME=PATH", action="append", default=[], type=_store_flag,
+                   help="one store by panel name; repeatable; before --data")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 

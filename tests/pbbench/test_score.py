@@ -105,14 +105,21 @@ def _foreign(s):
     return s | {"store_hash": h}
 
 
+def _unknown(s):
+    r = s["record"].copy()
+    r[3] = -1
+    return s | {"record": r}
+
+
 @pytest.mark.parametrize("edit, message", [
     (_shuffle, r"key \(store {h}, record {r1}\) is out of order at row 0"),
     (_missing, r"key \(store {h}, record {r0}\) is missing"),
     (_duplicate, r"key \(store {h}, record {rl}\) appears twice"),
     (_foreign, r"key \(store ffffffffffffffff, record {r2}\) is of another store"),
-], ids=["shuffled", "missing", "duplicated", "foreign-hash"])
+    (_unknown, r"key \(store {h}, record -1\) is not a target of onestep"),
+], ids=["shuffled", "missing", "duplicated", "foreign-hash", "not-a-target"])
 def test_bad_keys_are_one_line_errors_naming_the_first_bad_key(bench, tmp_path, edit, message):
-    """Shuffled, missing, duplicated or foreign-hash keys: a DataError naming the first bad key."""
+    """Shuffled, missing, duplicated, foreign-hash or unknown keys: a DataError naming the first bad key."""
     _, sets = pr.read_predictions(bench["local"])
     rec, h = sets["onestep"]["record"], sets["onestep"]["store_hash"][0][:16]
     bad = _rewrite(bench, tmp_path / "bad.npz", edit)
@@ -133,6 +140,10 @@ def test_score_cli_exits_2_with_one_line(bench, tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1 and r.stderr.startswith("pbbench: error: ") and "is missing" in r.stderr
 
 
+def _record_at(bench, i):
+    return int(pr.read_predictions(bench["local"])[1]["onestep"]["record"][i])
+
+
 def test_prediction_file_format_errors(bench, tmp_path):
     """A file of another format, a wrong shape or a NaN is a one-line error naming the entry."""
     path = tmp_path / "plain.npz"
@@ -144,14 +155,12 @@ def test_prediction_file_format_errors(bench, tmp_path):
         score.score_files("table1", [wrong], bench["ctx"])
     nan = _rewrite(bench, tmp_path / "nan.npz", lambda s: s | {"delta_m": np.where(
         np.arange(len(s["record"]))[:, None, None] == 4, np.nan, s["delta_m"])})
-    with pytest.raises(DataError, match=rf"record {s_rec(bench, 4)}\) is not finite"):
+    with pytest.raises(DataError, match=rf"record {_record_at(bench, 4)}\) is not finite"):
         score.score_files("table1", [nan], bench["ctx"])
+    with pytest.raises(DataError, match="already exists"):
+        _rewrite(bench, wrong, lambda s: s)
     with pytest.raises(RunError, match="not a table scored from predictions"):
         score.score_files("table4", [bench["local"]], bench["ctx"])
-
-
-def s_rec(bench, i):
-    return int(pr.read_predictions(bench["local"])[1]["onestep"]["record"][i])
 
 
 def test_manifest_is_json_with_the_prediction_fields(bench):
