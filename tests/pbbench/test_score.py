@@ -170,3 +170,14 @@ def test_manifest_is_json_with_the_prediction_fields(bench):
     assert m["sets"]["onestep"]["predict"]["delta_m"][0] == [33, 25]
     assert m["sets"]["rollout"]["predict"]["outcome"][0] == [5, 4]
     assert m["sets"]["decision"]["predict"]["score"][0] == [7]
+
+
+def test_one_file_scores_every_table_of_its_sets(bench):
+    """table1's file also scores table2 (its one-step set), fig-rollout and fig-decision with table1's values."""
+    t = bench["table"]
+    (per,) = score.score_files("table2", [bench["local"]], bench["ctx"])[1]
+    assert per["J"] == pytest.approx(t[("Local", "J1")], abs=1e-6)
+    (per,) = score.score_files("fig-rollout", [bench["local"]], bench["ctx"])[1]
+    assert per["J_1:5"] == pytest.approx(t[("Local", "J1:5")], abs=1e-6) and len(per) == 5
+    (per,) = score.score_files("fig-decision", [bench["local"]], bench["ctx"])[1]
+    assert per["regret"] == pytest.approx(t[("Local", "regret")], abs=1e-6)
