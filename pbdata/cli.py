@@ -10,7 +10,7 @@ import argparse
 import json
 import sys
 
-from pbdata import generate, ops
+from pbdata import distributed, generate, ops
 from pbdata.config import add_flags, flag_values
 from pbdata.errors import PbdataError
 from pbdata.generators.minislope import panels
@@ -74,6 +74,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="segments stepped together in one Newton model (a unit of work; default: the preset's)")
     mpm.add_argument("--time-budget", type=_positive_float, default=None, metavar="SECONDS",
                      help="stop cleanly at a scoop checkpoint before this many seconds have passed; --resume continues")
+    mpm.add_argument("--ray-gpus", type=_non_negative_float, default=None, metavar="G",
+                     help="with --ray: GPUs each task (a batch of --scenes segments) asks Ray for (default 1; "
+                          "0 simulates on the workers' CPUs)")
     _scan_parsers(sub)
     _ops_parsers(sub)
     _migrate_parser(sub)
@@ -236,6 +239,15 @@ def _common_generate_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=_positive, default=None,
                    help="processes building units in parallel (default: one per core); output does not depend on it")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--ray", nargs="?", const=LOCAL_RAY, default=None, metavar="ADDRESS",
+                   help="build the units as Ray tasks on the cluster at ADDRESS (auto, HOST:6379, ray://HOST:10001), "
+                        "or on a local cluster of --workers CPUs when no ADDRESS is given (ray extra; "
+                        "docs/distributed.md); output does not depend on it")
+    p.add_argument("--ray-retries", type=_non_negative, default=None, metavar="N",
+                   help="with --ray: reruns of a task whose worker process died (default 3)")
+
+
+LOCAL_RAY = "local"  # `--ray` without an address
 
 
 def _positive_float(text: str) -> float:
@@ -245,6 +257,16 @@ def _positive_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
     if not value > 0:
         raise argparse.ArgumentTypeError(f"must be > 0, got {value}")
+    return value
+
+
+def _non_negative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
     return value
 
 
@@ -356,22 +378,7 @@ def _run(args: argparse.Namespace) -> int:
         print(f"{out}: episode {args.episode}; open it with `rerun {out}`" if out else f"episode {args.episode}: sent to the viewer")
         return 0
     if args.command == "generate":
-        mode = "resume" if args.resume else "overwrite" if args.overwrite else "create"
-        if args.generator == "minislope":
-            p = panels.plan(args.panel, scale=args.scale, seed=args.seed)
-        else:
-            p = mpm_plan(args.scale, seed=args.seed, scenes=args.scenes,
-                         progress=not args.no_progress and args.workers == 1)
-        if args.batch_units:
-            p.batch_units = args.batch_units
-        budget = getattr(args, "time_budget", None)
-        store = generate.run(p, args.out, mode=mode, progress=not args.no_progress, workers=args.workers,
-                             time_budget_s=budget)
-        if budget is not None and not store.complete:
-            print(f"{args.out}: stopped inside the time budget at {store.units_done} of {store.planned_units} units; "
-                  "continue with --resume")
-        print(f"{args.out}: {store.n_records} records, {store.n_episodes} segments, hash {store.content_hash[:16]}")
-        return 0
+        return _run_generate(args)
     if args.command in ("import-scans", "render-scans"):
         return _run_scans(args)
     if args.command in OPS_COMMANDS:
@@ -379,6 +386,44 @@ def _run(args: argparse.Namespace) -> int:
     if args.command == "migrate":
         return _run_migrate(args)
     raise AssertionError(args.command)  # argparse rejects unknown commands
+
+
+def _run_generate(args: argparse.Namespace) -> int:
+    mode = "resume" if args.resume else "overwrite" if args.overwrite else "create"
+    ray = _ray_options(args)  # flag errors before any plan is built
+    if args.generator == "minislope":
+        p = panels.plan(args.panel, scale=args.scale, seed=args.seed)
+    else:
+        p = mpm_plan(args.scale, seed=args.seed, scenes=args.scenes,
+                     progress=not args.no_progress and args.workers == 1 and ray is None)
+    if args.batch_units:
+        p.batch_units = args.batch_units
+    budget = getattr(args, "time_budget", None)
+    if ray is not None:
+        store = distributed.run(p, args.out, ray, mode=mode, progress=not args.no_progress, time_budget_s=budget)
+    else:
+        store = generate.run(p, args.out, mode=mode, progress=not args.no_progress, workers=args.workers,
+                             time_budget_s=budget)
+    if budget is not None and not store.complete:
+        print(f"{args.out}: stopped inside the time budget at {store.units_done} of {store.planned_units} units; "
+              "continue with --resume")
+    print(f"{args.out}: {store.n_records} records, {store.n_episodes} segments, hash {store.content_hash[:16]}")
+    return 0
+
+
+def _ray_options(args: argparse.Namespace) -> distributed.RayOptions | None:
+    """``--ray`` and its flags as RayOptions (MPM tasks ask for one GPU each), or None without ``--ray``."""
+    gpus = getattr(args, "ray_gpus", None)
+    if args.ray is None:
+        for flag, value in (("--ray-retries", args.ray_retries), ("--ray-gpus", gpus)):
+            if value is not None:
+                raise distributed.RayError(f"{flag} applies to a Ray run only; add --ray [ADDRESS] or drop {flag}")
+        return None
+    distributed.import_ray()  # one line naming the extra, before any plan is built
+    return distributed.RayOptions(
+        address=None if args.ray == LOCAL_RAY else args.ray, workers=args.workers,
+        num_gpus=(1.0 if gpus is None else gpus) if args.generator == "mpm" else 0.0,
+        max_retries=3 if args.ray_retries is None else args.ray_retries)
 
 
 def _run_scans(args: argparse.Namespace) -> int:

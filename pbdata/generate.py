@@ -14,6 +14,8 @@ it starts the next batch of units only when the slowest batch so far would still
 time, and a plan with ``unit_deadline`` hands the deadline to its units, which stop at a
 checkpoint of their own (``BudgetStop``) when their next piece of work would not end by
 then. What was committed stays; ``mode="resume"`` continues.
+
+``pbdata.distributed.run`` builds the same units as Ray tasks and commits them the same way.
 """
 
 from __future__ import annotations
@@ -101,11 +103,11 @@ def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True
         if pool is not None:
             pool.terminate()
         raise
-    if unit_dir is not None and mode != "resume":
-        shutil.rmtree(unit_dir, ignore_errors=True)  # partial units of the store just replaced
+    if mode != "resume":  # partial units (or units a Ray run built, pbdata.distributed) of the store just replaced
+        shutil.rmtree(unit_dir_of(out), ignore_errors=True)
     made_on = plan.made_on() if plan.made_on else None
     done = store.units_done
-    bar = _bar(plan.unit_count, done, plan.generator, progress)
+    bar = progress_bar(plan.unit_count, done, plan.generator, progress)
     units = pool.imap(_make_unit, range(done, plan.unit_count)) if pool else map(make_unit, range(done, plan.unit_count))
     batch_s: list[float] = []  # wall time of each commit batch of this run
     try:
@@ -126,7 +128,7 @@ def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True
             batch_s.append(time.monotonic() - t0)
             if unit_dir is not None:  # committed: their checkpoints are spent
                 for p in unit_dir.glob("*"):
-                    if (unit := _unit_of(p)) is not None and unit < stop:
+                    if (unit := unit_of(p)) is not None and unit < stop:
                         shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
             bar.update(stop - done)
             done = stop
@@ -135,8 +137,8 @@ def run(plan: Plan, out: str | Path, mode: str = "create", progress: bool = True
         store.close()
         if pool is not None:
             pool.terminate()
-    if unit_dir is not None and done == plan.unit_count:
-        shutil.rmtree(unit_dir, ignore_errors=True)  # finished: no partial unit left to continue
+    if done == plan.unit_count:  # finished: no partial or built unit left to continue
+        shutil.rmtree(unit_dir_of(out), ignore_errors=True)
     return Store.open(out)
 
 
@@ -146,7 +148,7 @@ def unit_dir_of(out: str | Path) -> Path:
     return out.with_name(out.name + ".units")
 
 
-def _unit_of(path: Path) -> int | None:
+def unit_of(path: Path) -> int | None:
     """Unit number in a checkpoint's name (file ``<kind>-<unit>.<ext>`` or folder ``<kind>-<unit>``), or None."""
     tail = path.stem.rsplit("-", 1)[-1]
     return int(tail) if tail.isdigit() else None
@@ -165,7 +167,8 @@ def _pool(make_unit: Callable[[int], list[Episode]], workers: int):
     return multiprocessing.get_context("fork").Pool(workers)
 
 
-def _bar(total: int, initial: int, desc: str, enabled: bool):
+def progress_bar(total: int, initial: int, desc: str, enabled: bool):
+    """The tqdm bar of a generate run: ``total`` units, ``initial`` of them committed before."""
     from tqdm import tqdm
 
     return tqdm(total=total, initial=initial, desc=desc, unit="unit", disable=not enabled, leave=False)

@@ -18,7 +18,7 @@ LAYERS = [
     ("pbdata", "pbdata.errors", "pbdata.config", "pbdata.scale", "pbdata.environment", "pbdata.utility",
      "pbdata.schema"),
     ("pbdata.store", "pbdata.splits", "pbdata.migrate"),
-    ("pbdata.generate", "pbdata.generators", "pbdata.loaders", "pbdata.ops"),
+    ("pbdata.generate", "pbdata.distributed", "pbdata.generators", "pbdata.loaders", "pbdata.ops"),
     ("pbdata.dataset", "pbdata.torch"),
     ("pbdata.views", "pbdata.cli"),
     ("pbbench", "pbbench.errors", "pbbench.config", "pbbench.scales", "pbbench.stats", "pbbench.features",
