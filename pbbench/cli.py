@@ -13,13 +13,14 @@ from pbbench import runner, tables
 from pbbench.context import RunContext, check_device
 from pbbench.errors import PbbenchError, RunError
 from pbbench.train import measure_data_speed, measure_train_speed
+from pbdata import distributed
 from pbdata.errors import PbdataError
 from pbdata.generators import mpm
 from pbdata.generators.minislope import perf as minislope_perf
 from pbdata.loaders.scans import perf as scans_perf
 from pbdata.scale import Scale
 
-PERF_TARGETS = ("minislope", "train", "data", "mpm", "scans")
+PERF_TARGETS = ("minislope", "train", "data", "mpm", "scans", "generate")
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -117,6 +118,8 @@ def _perf(args: argparse.Namespace) -> int:
         result = minislope_perf.measure(seconds=args.seconds, device=args.device)
     elif args.target == "mpm":
         result = mpm.measure(args.mpm_scale or Scale.SMOKE, scoops=args.scoops or 1, scenes=args.scenes or 1)
+    elif args.target == "generate":  # serial vs --workers 2 vs --ray on a local 2-CPU cluster
+        result = distributed.measure(seconds=args.seconds, workers=2)
     elif args.target == "scans":
         result = scans_perf.measure(seconds=args.seconds)
     elif args.target == "data":  # the smoke tiles panel, generated under runs/ on first use

@@ -165,7 +165,8 @@ def run(plan: Plan, out: str | Path, options: RayOptions = RayOptions(), mode: s
 
 def _init(ray, options: RayOptions) -> None:
     if options.address is None:
-        ray.init(num_cpus=options.workers or os.cpu_count() or 1, include_dashboard=False,
+        # address "local": always a new cluster of this process, never one a `ray start` left running here
+        ray.init(address="local", num_cpus=options.workers or os.cpu_count() or 1, include_dashboard=False,
                  logging_level=logging.WARNING)
     else:
         try:
@@ -386,9 +387,12 @@ def measure(seconds: float = 3.0, workers: int = 2, panel: str = "sequential", s
     ``<how>_scoops_per_s`` (how: serial, workers, ray; wall clock of the whole ``run`` incl. commits, after
     the workers' first task: numba caches loaded), ``<how>_efficiency`` (rate / (``workers`` x serial rate)),
     ``same_content_hash``, ``ray_start_s`` (``ray.init`` of the local cluster), ``ray_warmup_s`` (the
-    first tasks: worker processes start and import pbdata), ``ray_task_overhead_s`` (round trip of an
-    empty task, mean of 200 submitted at once), ``scoop_build_s`` (serial seconds per scoop) and
-    ``commit_records_per_s`` (``Store.append`` alone: the driver's ceiling), ``load_average_1min``.
+    first tasks: worker processes start and import pbdata), ``ray_task_overhead_s`` (wall per task and
+    slot of 200 empty tasks submitted at once), ``scoop_build_s`` (one process building the plan's scoops,
+    no store), ``commit_fixed_s`` + ``commit_per_record_s`` x records: the cost of one ``Store.append`` into
+    a new store, fitted from an append of one episode and one of all, best of 3 each (the single writer's
+    ceiling), and
+    ``load_average_1min``.
     """
     ray = import_ray()
     if ray.is_initialized():
@@ -413,9 +417,8 @@ def measure(seconds: float = 3.0, workers: int = 2, panel: str = "sequential", s
             rates[how] = s.n_records / (time.perf_counter() - t0)
             hashes[how] = s.content_hash
         out["scoops"] = s.n_records
-        out["scoop_build_s"] = 1 / rates["serial"]
         t0 = time.perf_counter()
-        ray.init(num_cpus=workers, include_dashboard=False, logging_level=logging.WARNING)
+        ray.init(address="local", num_cpus=workers, include_dashboard=False, logging_level=logging.WARNING)
         try:
             out["ray_start_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
@@ -432,14 +435,22 @@ def measure(seconds: float = 3.0, workers: int = 2, panel: str = "sequential", s
             out["ray_task_overhead_s"] = (time.perf_counter() - t0) / 200 * workers  # per slot
         finally:
             ray.shutdown()
-        commit = plan(16)  # committed 4 units an append, as a task of 4 units would be
-        batches = [[ep for u in range(b, b + 4) for ep in commit.make_unit(u)] for b in range(0, 16, 4)]
-        with Store.create(tmp_path / "commit.zarr", generator=commit.generator, config=commit.config,
-                          optional_fields=commit.optional_fields, hidden_fields=commit.hidden_fields) as st:
-            t0 = time.perf_counter()
-            for b in batches:
-                st.append(b)
-            out["commit_records_per_s"] = st.n_records / (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        episodes = [ep for u in range(units) for ep in p.make_unit(u)]
+        out["scoop_build_s"] = (time.perf_counter() - t0) / sum(len(ep) for ep in episodes)
+        sizes, append_s = [], []
+        for name, eps in (("one", episodes[:1]), ("all", episodes)):  # each into a new store, best of 3
+            best = math.inf
+            for k in range(3):
+                with Store.create(tmp_path / f"commit-{name}-{k}.zarr", generator=p.generator, config=p.config,
+                                  optional_fields=p.optional_fields, hidden_fields=p.hidden_fields) as st:
+                    t0 = time.perf_counter()
+                    st.append(eps)
+                    best = min(best, time.perf_counter() - t0)
+            append_s.append(best)
+            sizes.append(sum(len(ep) for ep in eps))
+        out["commit_per_record_s"] = (append_s[1] - append_s[0]) / (sizes[1] - sizes[0])
+        out["commit_fixed_s"] = append_s[0] - sizes[0] * out["commit_per_record_s"]
     for how, rate in rates.items():
         out[f"{how}_scoops_per_s"] = rate
         if how != "serial":

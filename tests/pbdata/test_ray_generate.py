@@ -87,7 +87,7 @@ def fork_hashes(tmp_path_factory) -> dict[str, str]:
 @pytest.fixture(scope="module")
 def cluster(fork_hashes) -> str:
     """A local Ray cluster of 2 CPUs for the module; its GCS address (other drivers join it)."""
-    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level=logging.WARNING)
     register_by_value()
     try:
         yield ray.get_runtime_context().gcs_address
@@ -229,3 +229,37 @@ def test_without_the_ray_package_the_flag_is_a_one_line_error(tmp_path, monkeypa
     err = capsys.readouterr().err.strip()
     assert err == f"pbdata: error: --ray needs the ray package: pip install -e '.[ray]' (tested: {distributed.RAY_TESTED})"
     assert not (tmp_path / "s.zarr").exists()
+
+
+@pytest.mark.slow  # ~1 min: a serial, a forked and a Ray run of the same plan, and a cluster of its own
+def test_perf_generate_times_three_runs_of_one_plan_with_one_hash():
+    """`measure` (pbbench perf generate) builds one plan three ways with the same content hash and reports
+    each rate and the Ray and commit costs."""
+    code = "import json; from pbdata import distributed; print(json.dumps(distributed.measure(seconds=1)))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["same_content_hash"] is True
+    for how in ("serial", "workers", "ray"):
+        assert out[f"{how}_scoops_per_s"] > 0
+    assert out["ray_task_overhead_s"] > 0 and out["scoop_build_s"] > 0
+    assert np.isfinite([out["commit_fixed_s"], out["commit_per_record_s"]]).all()  # a fit: noise may tip a sign
+
+
+def test_a_time_budget_reaches_the_units_and_resume_finishes(tmp_path, fork_hashes, cluster):
+    """A plan whose units take the deadline stops at a unit inside a 1.5 s budget; --resume completes it
+    with the uninterrupted hash."""
+    inner = make_plan(str(tmp_path), sleep_s=0.3)
+
+    def make_unit(u: int, deadline: float | None = None):
+        if deadline is not None and time.monotonic() + 0.3 > deadline:
+            raise generate.BudgetStop(f"unit {u} would end after the deadline")
+        return inner.make_unit(u)
+
+    budgeted = Plan(generator=inner.generator, config=inner.config, unit_count=inner.unit_count, make_unit=make_unit,
+                    hidden_fields=HIDDEN, batch_units=2, unit_deadline=True)
+    out = tmp_path / "s.zarr"
+    partial = distributed.run(budgeted, out, distributed.RayOptions(units_per_task=1), progress=False,
+                              time_budget_s=1.5)
+    assert 0 < partial.units_done < 8 and not partial.complete
+    store = distributed.run(make_plan(str(tmp_path)), out, mode="resume", progress=False)
+    assert store.complete and store.content_hash == fork_hashes["test"]
