@@ -30,6 +30,7 @@ import math
 import os
 import pickle
 import shutil
+import socket
 import tempfile
 import time
 import uuid
@@ -141,21 +142,22 @@ def run(plan: Plan, out: str | Path, options: RayOptions = RayOptions(), mode: s
     ray = import_ray()
     deadline = None if time_budget_s is None else time.monotonic() + time_budget_s
     out = Path(out).resolve()  # workers may run in another folder
-    store = Store.create(out, generator=plan.generator, config=plan.config, optional_fields=plan.optional_fields,
-                         hidden_fields=plan.hidden_fields, mode=mode, planned_units=plan.unit_count,
-                         planned_records=plan.record_count)
     units_path = unit_dir_of(out)
-    if mode != "resume":
-        shutil.rmtree(units_path, ignore_errors=True)  # partial or built units of the store just replaced
-    started = False
+    started = not ray.is_initialized()
+    if started:
+        _init(ray, options)
+    store = None
     try:
-        if not ray.is_initialized():
-            _init(ray, options)
-            started = True
-        slots = _slots(ray, options, local=started)
+        slots = _slots(ray, options, local=started and options.address is None)  # before anything is written
+        store = Store.create(out, generator=plan.generator, config=plan.config, optional_fields=plan.optional_fields,
+                             hidden_fields=plan.hidden_fields, mode=mode, planned_units=plan.unit_count,
+                             planned_records=plan.record_count)
+        if mode != "resume":
+            shutil.rmtree(units_path, ignore_errors=True)  # partial or built units of the store just replaced
         done = _Driver(ray, plan, store, units_path, options, slots, deadline, progress).run()
     finally:
-        store.close()
+        if store is not None:
+            store.close()
         if started:
             ray.shutdown()
     if done == plan.unit_count:
@@ -169,12 +171,26 @@ def _init(ray, options: RayOptions) -> None:
         ray.init(address="local", num_cpus=options.workers or os.cpu_count() or 1, include_dashboard=False,
                  logging_level=logging.WARNING)
     else:
+        _check_reachable(options.address)
         try:
             ray.init(address=options.address, logging_level=logging.WARNING)
         except (ConnectionError, ValueError, RuntimeError) as e:
             raise RayError(f"--ray {options.address}: cannot join this Ray cluster ({type(e).__name__}: {e}); "
                            "start it with `ray start --head` or pass its address (auto, HOST:6379, "
                            "ray://HOST:10001)") from None
+
+
+def _check_reachable(address: str) -> None:
+    """Raise RayError when a HOST:PORT address does not accept connections: ray.init would wait minutes for
+    it (measured: still waiting after 120 s on a closed port); ``auto`` and ``ray://`` fail by themselves."""
+    host, sep, port = address.rpartition(":")
+    if "://" in address or not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=10).close()
+    except OSError as e:
+        raise RayError(f"--ray {address}: nothing answers there ({e.strerror or e}); start the head with "
+                       "`ray start --head --port=6379` and pass its HOST:PORT, or --ray auto on a cluster node") from None
 
 
 def _slots(ray, options: RayOptions, local: bool) -> int:
@@ -202,8 +218,10 @@ class _Driver:
                  deadline: float | None, progress: bool):
         self.ray, self.plan, self.store, self.units_path = ray, plan, store, units_path
         self.slots, self.deadline = slots, deadline
-        # tasks in flight plus results held for their turn: every slot busy with the next task queued, and
-        # room for results finished ahead of a slower task before the slots wait for it
+        # tasks in flight: every slot busy with the next task queued (with --workers on a cluster: no more than
+        # that many at once); plus results held for their turn: room for results finished ahead of a slower
+        # task before the slots wait for it
+        self.in_flight_cap = slots if options.address is not None and options.workers is not None else 2 * slots
         self.window = 4 * slots
         remaining = plan.unit_count - store.units_done
         self.per_task = options.units_per_task or max(1, min(plan.batch_units, math.ceil(remaining / (4 * slots))))
@@ -227,7 +245,8 @@ class _Driver:
         stopping = False  # no new tasks: time budget reached
         try:
             while True:
-                while not stopping and next_unit < plan.unit_count and len(in_flight) + len(self.results) < self.window:
+                while not stopping and next_unit < plan.unit_count and len(in_flight) < self.in_flight_cap \
+                        and len(in_flight) + len(self.results) < self.window:
                     if next_unit in self.built:
                         next_unit = self.built[next_unit][0]
                         continue

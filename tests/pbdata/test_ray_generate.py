@@ -263,3 +263,15 @@ def test_a_time_budget_reaches_the_units_and_resume_finishes(tmp_path, fork_hash
     assert 0 < partial.units_done < 8 and not partial.complete
     store = distributed.run(make_plan(str(tmp_path)), out, mode="resume", progress=False)
     assert store.complete and store.content_hash == fork_hashes["test"]
+
+
+def test_an_address_where_nothing_answers_is_a_one_line_error():
+    """--ray HOST:PORT with no Ray head there fails at once, naming the address and how to start a head."""
+    import socket
+
+    with socket.socket() as s:  # a port that was free a moment ago: nothing listens on it
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(distributed.RayError, match=f"--ray 127.0.0.1:{port}: nothing answers there .*ray start --head"):
+        distributed._check_reachable(f"127.0.0.1:{port}")
+    distributed._check_reachable("auto")  # left to ray.init, which fails fast by itself
