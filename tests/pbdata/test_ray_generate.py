@@ -24,8 +24,6 @@ from pbdata.generate import Plan
 from pbdata.generators.minislope import panels
 from pbdata.store import Store
 
-ray = pytest.importorskip("ray")
-
 HERE = Path(__file__).resolve().parent
 PANEL = ["generate", "minislope", "--panel", "sequential", "--scale", "smoke", "--seed", "3", "--no-progress"]
 
@@ -73,6 +71,7 @@ def _built(log_dir: Path) -> list[int]:
 def fork_hashes(tmp_path_factory) -> dict[str, str]:
     """The smoke panel's content hash serial and with --workers 2, taken before Ray starts in this process
     (a fork after ray.init would copy Ray's gRPC threads into the children)."""
+    pytest.importorskip("ray")  # the tests without a cluster run without ray too
     out = tmp_path_factory.mktemp("fork")
     hashes = {}
     for workers in (1, 2):
@@ -87,6 +86,7 @@ def fork_hashes(tmp_path_factory) -> dict[str, str]:
 @pytest.fixture(scope="module")
 def cluster(fork_hashes) -> str:
     """A local Ray cluster of 2 CPUs for the module; its GCS address (other drivers join it)."""
+    import ray
     ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level=logging.WARNING)
     register_by_value()
     try:
@@ -200,6 +200,7 @@ def test_driver_killed_then_resumed_continues_to_the_uninterrupted_store(tmp_pat
 def test_mpm_tasks_ask_ray_for_one_gpu_each(cluster):
     """`generate mpm --ray` submits tasks with num_gpus=1 (--ray-gpus 0: none); MiniSlope asks for none; a
     local cluster without GPUs refuses GPU tasks in one line."""
+    import ray
     parse = cli._parser().parse_args
     mpm = cli._ray_options(parse(["generate", "mpm", "--out", "x.zarr", "--ray"]))
     assert mpm.num_gpus == 1 and mpm.address is None
@@ -235,6 +236,7 @@ def test_without_the_ray_package_the_flag_is_a_one_line_error(tmp_path, monkeypa
 def test_perf_generate_times_three_runs_of_one_plan_with_one_hash():
     """`measure` (pbbench perf generate) builds one plan three ways with the same content hash and reports
     each rate and the Ray and commit costs."""
+    pytest.importorskip("ray")
     code = "import json; from pbdata import distributed; print(json.dumps(distributed.measure(seconds=1)))"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     out = json.loads(r.stdout.strip().splitlines()[-1])
