@@ -4,7 +4,7 @@
 episodes under fresh episode ids and matched-group labels (a large MiniSlope collection without
 simulating it again; the operations only move bytes, so what the records hold does not change
 their cost). ``measure`` times each operation in a fresh Python process and reads that
-process's peak resident memory (``ru_maxrss``), beside the peak of a process that only imports
+process's peak resident memory (Linux ``VmHWM``; ``ru_maxrss`` elsewhere), beside the peak of a process that only imports
 ``pbdata.ops``, so a peak that does not grow with the store shows the operation streams.
 """
 
@@ -27,7 +27,7 @@ from pbdata.store import RECORD_SHARD, Store
 
 OPERATIONS = ("select", "merge", "export_parquet", "export_npz", "stats")
 
-# Each child runs one operation and prints {"seconds", "peak_rss_mib"}; ru_maxrss is in KiB on Linux.
+# Each child runs one operation and prints {"seconds", "peak_rss_mib"}; VmHWM and ru_maxrss are in KiB.
 _CHILD = """
 import json, resource, sys, time
 from pbdata import ops
@@ -44,7 +44,12 @@ elif op == "export_npz":
 elif op == "stats":
     ops.stats(src, save=False)
 seconds = time.perf_counter() - t0
-print(json.dumps({"seconds": seconds, "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+try:  # VmHWM: this process's own high-water mark (ru_maxrss keeps the forking parent's across exec)
+    status = open("/proc/self/status").read()
+    peak_mib = int(status.split("VmHWM:")[1].split()[0]) / 1024
+except (OSError, IndexError):
+    peak_mib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps({"seconds": seconds, "peak_rss_mib": peak_mib}))
 """
 
 
@@ -73,12 +78,16 @@ def replicate(src: str | os.PathLike, out: str | os.PathLike, records: int, firs
                       ) as dst:
         for u, group in enumerate(groups, start=1):
             eps = []
-            for c, e in (plan[i] for i in group):
-                data, hid = _read_records(store, np.arange(starts[e], starts[e + 1]))
+            for c in sorted({plan[i][0] for i in group}):  # one read per copy: its episodes are consecutive
+                e = [plan[i][1] for i in group if plan[i][0] == c]
+                lo = int(starts[e[0]])
+                data, hid = _read_records(store, np.arange(lo, int(starts[e[-1] + 1])))
                 data["episode_id"] = data["episode_id"] + c * id_step
                 g = data["matched_group"]
                 data["matched_group"] = np.where(g >= 0, g + c * group_step, g).astype(g.dtype)
-                eps.append(EpisodeColumns(data, hid))
+                for k in e:
+                    sl = slice(int(starts[k]) - lo, int(starts[k + 1]) - lo)
+                    eps.append(EpisodeColumns({n: a[sl] for n, a in data.items()}, {n: a[sl] for n, a in hid.items()}))
             dst.append(eps, units_done=u)
     return Store.open(out)
 
@@ -94,8 +103,8 @@ def measure(src: str | os.PathLike, records: int, folder: str | os.PathLike | No
     """Records/s and peak RSS [MiB] of each operation on a ``records``-record copy of ``src``.
 
     Keys: ``ops/records``; ``ops/replicate_records_per_s`` (writing the copy, i.e. ``Store.append``);
-    ``ops/<op>_records_per_s`` and ``ops/<op>_peak_rss_mib`` for ``OPERATIONS`` (merge reads two
-    copies, each of ``records``, and its rate counts the records it writes); ``ops/import_peak_rss_mib``,
+    ``ops/<op>_records_per_s`` and ``ops/<op>_peak_rss_mib`` for ``OPERATIONS`` (merge joins the
+    store and a replica an eighth its size under other ids; its rate counts the records it writes); ``ops/import_peak_rss_mib``,
     the peak of a process that only imports pbdata.ops and opens nothing."""
     with tempfile.TemporaryDirectory(dir=folder, prefix="pbdata-ops-perf-") as tmp:
         tmp = Path(tmp)
@@ -104,7 +113,8 @@ def measure(src: str | os.PathLike, records: int, folder: str | os.PathLike | No
         out: dict[str, float] = {"ops/records": float(big.n_records),
                                  "ops/replicate_records_per_s": big.n_records / (time.perf_counter() - t0)}
         copies = -(-records // Store.open(src).n_records)
-        other = replicate(src, tmp / "b.zarr", records, first_copy=copies)  # as big, under other ids: merge writes both
+        # merge's second input: an eighth as large under other ids, so merge reads and writes every record of both
+        other = replicate(src, tmp / "b.zarr", max(1, records // 8), first_copy=copies)
         base = _child(str(big.path), str(tmp / "none"), "none")
         out["ops/import_peak_rss_mib"] = base["peak_rss_mib"]
         for op in OPERATIONS:
