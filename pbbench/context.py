@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from pbbench.errors import RunError
-from pbbench.leaderboard import REPO, RUNS, output_dir
+from pbbench.leaderboard import HOME, RUNS, output_dir
 from pbbench.protocols import require_store
 from pbbench.scales import run_scale
 from pbbench.train import TrainConfig, key_of, load_or_train
@@ -190,8 +190,9 @@ class RunContext:
         return self.settings.decision_epochs
 
     def mpm_default_path(self) -> Path:
-        """data/mpm.zarr at paper scale (the GPU collection, docs/mpm.md), else runs/data/<scale>/mpm-seed0.zarr."""
-        return REPO / "data" / "mpm.zarr" if self.settings.mpm_in_repo else self.root / "data" / self.scale / "mpm-seed0.zarr"
+        """data/mpm.zarr at paper scale (the GPU collection, docs/mpm.md; in the checkout, or ``leaderboard.HOME``
+        when installed), else runs/data/<scale>/mpm-seed0.zarr."""
+        return HOME / "data" / "mpm.zarr" if self.settings.mpm_in_repo else self.root / "data" / self.scale / "mpm-seed0.zarr"
 
     def mpm_store(self) -> Store:
         """The MPM store; never generated here (paper scale needs a GPU): a missing one is an error.

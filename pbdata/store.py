@@ -60,7 +60,7 @@ from zarr.codecs import ZstdCodec
 from zarr.core.buffer import default_buffer_prototype
 from zarr.core.sync import sync
 
-from pbdata import __version__, environment
+from pbdata import __version__, environment, paths
 from pbdata.errors import SchemaError, StoreError
 from pbdata.schema import (
     FIELD_BY_NAME,
@@ -82,7 +82,12 @@ _MODES = ("create", "resume", "overwrite")
 
 
 def code_version() -> str:
-    """Package version plus the git commit of the source tree when available."""
+    """Package version plus the git commit of the source tree when available.
+
+    Installed from a wheel there is no tree of ours to ask: git would answer for whatever
+    repository holds site-packages (a project's .venv), so the version alone is given."""
+    if paths.source_tree() is None:
+        return __version__
     try:
         sha = subprocess.run(
             ["git", "rev-parse", "--short=12", "HEAD"],

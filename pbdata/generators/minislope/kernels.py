@@ -15,14 +15,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+
+from pbdata.paths import njit_cached
 
 FOOTPRINT = 1  # label bit: cell swept by the bucket
 LIP = 2  # label bit: footprint cell of the spill zone at the end of the sweep
 CROP = 4  # label bit: cell centre inside the 5 x 5 m action-frame crop
 
 
-@njit(cache=True)
+@njit_cached()
 def _sweep_cells(n, ex, ey, ch, sh, n_st, du, n_lat, dv, width, cell):
     """World cell (row, col) of every sweep sample, (n_st, n_lat) each; -1 where off the world."""
     rows = np.full((n_st, n_lat), -1, np.int64)
@@ -39,7 +40,7 @@ def _sweep_cells(n, ex, ey, ch, sh, n_st, du, n_lat, dv, width, cell):
     return rows, cols
 
 
-@njit(cache=True)
+@njit_cached()
 def _lip_path(h, rows, cols, du, travel, depth, pen_m, l_curl):
     """Lip elevation per station: line fitted to the width-averaged surface minus depth x profile.
 
@@ -77,7 +78,7 @@ def _lip_path(h, rows, cols, du, travel, depth, pen_m, l_curl):
     return zb, True
 
 
-@njit(cache=True)
+@njit_cached()
 def _cross_section(h, s, kres, rows, cols, k, z):
     """Cut depth summed over the lateral samples of station k for lip elevation z: (plain [m],
     weighted by each sample's cutting resistance ``kres`` (n_st, n_lat) [m kPa])."""
@@ -95,7 +96,7 @@ def _cross_section(h, s, kres, rows, cols, k, z):
     return a, aw
 
 
-@njit(cache=True)
+@njit_cached()
 def _station_forces(h, s, kres, rows, cols, zb, du, dv, sf, breakout_kn, overshoot, rho_g_kn, capacity):
     """Force at each station (cutting + load weight); lifts zb in place where it would exceed breakout.
 
@@ -141,7 +142,7 @@ def _station_forces(h, s, kres, rows, cols, zb, du, dv, sf, breakout_kn, oversho
     return force, f_cut, max_lift, engaged * du
 
 
-@njit(cache=True)
+@njit_cached()
 def _remove(h, s, loos, labels, rows, cols, zb, du, travel, spill_len, swell):
     """Lower every swept cell to the lowest lip elevation that passed it (not below support).
 
@@ -178,7 +179,7 @@ def _remove(h, s, loos, labels, rows, cols, zb, du, travel, spill_len, swell):
     return removed, removed_loose, fr0, fr1, fc0, fc1, hmin
 
 
-@njit(cache=True)
+@njit_cached()
 def _label_crop(labels, ex, ey, ch, sh, cell, u0, u1, v0, v1):
     """Set bit 4 on cells whose centre lies in the crop rectangle [u0, u1] x [v0, v1]; returns its box."""
     n = labels.shape[0]
@@ -202,7 +203,7 @@ def _label_crop(labels, ex, ey, ch, sh, cell, u0, u1, v0, v1):
     return lr0, lr1, lc0, lc1
 
 
-@njit(cache=True)
+@njit_cached()
 def _fail_kernel(h, s, loos, labels, r0, r1, c0, c1, coh, hf_per_kpa, loose_coh_drop, tan_beta, tan_phi, cell, path_cells,
                  capture_frac, need_touch, hmin_ref, fr0, fr1, fc0, fc1):
     """Localized failure in the region [r0, r1) x [c0, c1) (Jacobi: all cells judged on the same surface).
@@ -302,7 +303,7 @@ def _fail_kernel(h, s, loos, labels, r0, r1, c0, c1, coh, hf_per_kpa, loose_coh_
     return moved, captured, q_fp, q_crop, br0, br1, bc0, bc1
 
 
-@njit(cache=True)
+@njit_cached()
 def _spill_kernel(h, loos, labels, fr0, fr1, fc0, fc1, spill_m):
     """Spread ``spill_m`` (volume / cell area) evenly over the lip cells (else all footprint cells)."""
     for bit in (2, 1):
@@ -322,7 +323,7 @@ def _spill_kernel(h, loos, labels, fr0, fr1, fc0, fc1, spill_m):
     return False
 
 
-@njit(cache=True)
+@njit_cached()
 def _pocket_kernel(h, s, loos, pocket, pid, labels, rows, cols, reach_cells, capture_frac, dry):
     """Run-out of the loose pockets the sweep cuts into (``dry``: only measure it).
 
@@ -410,7 +411,7 @@ def _pocket_kernel(h, s, loos, pocket, pid, labels, rows, cols, reach_cells, cap
     return moved, captured, out_fp, q_crop, min(br0, fr0), max(br1, fr1), min(bc0, fc0), max(bc1, fc1)
 
 
-@njit(cache=True)
+@njit_cached()
 def _resistance_kernel(kmap, loos, rows, cols, log_keep):
     """``_sample_resistance``: exp(L log_keep) by its Taylor series (|L log_keep| <= 2.3 for drops up to
     0.9; 24 terms leave < 1e-16 relative), multiplies and divides only, so every CPU gives the same bits.
@@ -454,7 +455,7 @@ def _resistance_kernel(kmap, loos, rows, cols, log_keep):
     return out.reshape(rows.shape)
 
 
-@njit(cache=True, inline="always")
+@njit_cached(inline="always")
 def _pairwise_leaf(a, i0, n):
     """numpy's pairwise sum of a[i0:i0 + n] for n <= 128: eight partial sums, then the rest in order."""
     if n < 8:
@@ -477,7 +478,7 @@ def _pairwise_leaf(a, i0, n):
     return res
 
 
-@njit(cache=True)
+@njit_cached()
 def _pairwise_sum(a, n):
     """Sum of a[:n] in numpy's pairwise order (halves cut to multiples of 8 down to blocks of 128), so
     a mean computed here has the bits ``np.mean`` gives. Iterative: numba's cache cannot hold a
@@ -508,7 +509,7 @@ def _pairwise_sum(a, n):
     return part[0]
 
 
-@njit(cache=True)
+@njit_cached()
 def _gather_mean(field, rows, cols):
     """(count, mean) of ``field`` at the sweep samples on the world (rows >= 0), in sample order."""
     buf = np.empty(rows.size)
@@ -523,7 +524,7 @@ def _gather_mean(field, rows, cols):
     return count, _pairwise_sum(buf, count) / count
 
 
-@njit(cache=True)
+@njit_cached()
 def _any_nonzero(a):
     """``a.any()`` for a 2-D float array, stopping at the first non-zero cell."""
     for r in range(a.shape[0]):

@@ -40,8 +40,10 @@ import math
 
 import numba
 import numpy as np
-from numba import njit, prange, types
+from numba import prange, types
 from numba.extending import overload
+
+from pbdata.paths import njit_cached
 
 _REGION_MARGIN = 3  # cells around the relaxation box quantized into the kernel's block layout
 
@@ -69,7 +71,7 @@ _LIMIT_Q = 1 << 29  # |height - floor| < 512 m: every height difference (ghosts 
 _GHOST = 1 << 30  # height = support of padding cells, so no edge touching one moves anything
 
 
-@njit(cache=True, inline="always")
+@njit_cached(inline="always")
 def _quanta(h, s, floor_m):
     """(height, support) quanta of one cell: height rounded to the nearest quantum above ``floor_m``;
     support = height - the whole quanta of movable material (floor), so it never rises above s."""
@@ -99,7 +101,7 @@ def _half_gain(flux_gain: float) -> float | None:
     return None if flux_gain == 1.0 else 0.5 * flux_gain
 
 
-@njit(cache=True, inline="always")
+@njit_cached(inline="always")
 def _edges(hs, ss, ia, ib, m, crit_q, tol_q, half_gain):
     """Topple the m disjoint edges (hs[ia + k], hs[ib + k]) of the int32 block arrays in place.
 
@@ -128,7 +130,7 @@ def _edges(hs, ss, ia, ib, m, crit_q, tol_q, half_gain):
         hs[ub + k] = np.int32(b + fs)
 
 
-@njit(cache=True, inline="always")
+@njit_cached(inline="always")
 def _class_pass(hs, ss, cls, r0, r1, c0, c1, R0, C0, W, nrb, L, crit, tol, half_gain):
     """One edge class over the box [r0, r1) x [c0, c1) (edges with both cells in it), in place.
 
@@ -163,13 +165,13 @@ def _class_pass(hs, ss, cls, r0, r1, c0, c1, R0, C0, W, nrb, L, crit, tol, half_
                 _edges(hs, ss, a0 + k * L + j0, b0 + k * L + j0, j1 - j0, crit, tol, half_gain)
 
 
-@njit(cache=True, inline="always")
+@njit_cached(inline="always")
 def _at(r, c, R0, C0, nrb, L):
     """Block-array index of cell (r, c) (``_class_pass``)."""
     return (2 * ((r - R0) & 1) + ((c - C0) & 1)) * nrb * L + ((r - R0) >> 1) * L + ((c - C0) >> 1)
 
 
-@njit(cache=True)
+@njit_cached()
 def _split(h, s, floor_m, R0, R1, C0, C1):
     """Quantize rows [R0, R1) x columns [C0, C1) into the four parity blocks (``_class_pass``).
 
@@ -188,7 +190,7 @@ def _split(h, s, floor_m, R0, R1, C0, C1):
     return hs, ss, nrb, L
 
 
-@njit(cache=True, inline="always")
+@njit_cached(inline="always")
 def _sink_run(hs, ss, i0, stride, n, crit, tol, half_gain):
     """Drain the n cells hs[i0 + k stride] into the ghost ring at the floor (quantum 0); outflow quanta."""
     left = 0
@@ -203,7 +205,7 @@ def _sink_run(hs, ss, i0, stride, n, crit, tol, half_gain):
     return left
 
 
-@njit(cache=True)
+@njit_cached()
 def _sink_pass(hs, ss, r0, r1, c0, c1, nr, nc, R0, C0, nrb, L, crit, tol, half_gain):
     """Open boundary: a ghost ring at the floor absorbs what topples out of the box's world-edge
     cells, sides in the order top, bottom, left, right (each side's cells in one pass; a corner
@@ -227,7 +229,7 @@ def _sink_pass(hs, ss, r0, r1, c0, c1, nr, nc, R0, C0, nrb, L, crit, tol, half_g
     return left
 
 
-@njit(cache=True)
+@njit_cached()
 def _changed(hs, prev, col, k0, k1, R0, C0, nrb, L):
     """Bounding box (r0, r1, c0, c1) inclusive of the cells whose quanta differ from ``prev`` in block
     rows [k0, k1) (r1 = -1 if none), and ``prev`` updated to ``hs`` there. ``col`` (2 L,) int32 scratch."""
@@ -262,7 +264,7 @@ def _changed(hs, prev, col, k0, k1, R0, C0, nrb, L):
     return cr0, cr1, cc0, cc1
 
 
-@njit(cache=True)
+@njit_cached()
 def _relax_kernel(h, s, crit, half_gain, tol, r0, r1, c0, c1, max_sweeps, floor_m, margin):
     """Relax ``h`` in place from the box [r0, r1) x [c0, c1), re-fitting the box every sweep.
 
@@ -334,7 +336,7 @@ def _relax_kernel(h, s, crit, half_gain, tol, r0, r1, c0, c1, max_sweeps, floor_
     return sweeps, updates, converged, left, ur0, ur1, uc0, uc1
 
 
-@njit(cache=True, parallel=True)
+@njit_cached(parallel=True)
 def _relax_batch_kernel(h, s, crit, half_gain, tol, boxes, max_sweeps, floor_m, margin, out):
     """``_relax_kernel`` on B independent worlds h[b], s[b] (B, N, N), spread over the threads (prange).
 
@@ -348,7 +350,7 @@ def _relax_batch_kernel(h, s, crit, half_gain, tol, boxes, max_sweeps, floor_m, 
         out[b, 4], out[b, 5], out[b, 6], out[b, 7] = a0, a1, a2, a3
 
 
-@njit(cache=True)
+@njit_cached()
 def _region_sums(h, labels, bit_a, bit_b, r0, r1, c0, c1):
     """(sum of h over cells whose label has ``bit_a``, sum over cells with ``bit_b``) inside the box."""
     a = 0.0
@@ -363,7 +365,7 @@ def _region_sums(h, labels, bit_a, bit_b, r0, r1, c0, c1):
     return a, b
 
 
-@njit(cache=True)
+@njit_cached()
 def _mark_loosened(h, before, r0, c0, loos, thresh):
     """Set loosened = 1 where |h - before| > thresh; ``before`` is the box copy starting at (r0, c0)."""
     for i in range(before.shape[0]):
@@ -372,7 +374,7 @@ def _mark_loosened(h, before, r0, c0, loos, thresh):
                 loos[r0 + i, c0 + j] = 1.0
 
 
-@njit(cache=True)
+@njit_cached()
 def _relax_stage_kernel(h, s, loos, labels, label_box, loose_box, box, band, crit, crit2, half_gain, tol, max_sweeps,
                         floor_m, margin, thresh, slump, slump_sweeps, fp_bit, crop_bit):
     """The relax stage (``physics._relax``) in one call: relaxation from ``box``, loosening of what moved

@@ -29,9 +29,9 @@ import dataclasses
 import math
 
 import numpy as np
-from numba import njit
 
 from pbdata.generators.minislope.config import SensingConfig
+from pbdata.paths import njit_cached
 
 _DEFAULT = SensingConfig()
 
@@ -127,7 +127,7 @@ def crop_to_world_cells(entry_x_m: float, entry_y_m: float, heading_rad: float, 
     return np.clip(rows, 0, cell_count - 1), np.clip(cols, 0, cell_count - 1), inside
 
 
-@njit(cache=True)
+@njit_cached()
 def _bilinear(h, cell, x, y):
     """Bilinear height at (x, y) from cell-centred samples, coordinates clamped into the grid."""
     n = h.shape[0]
@@ -142,7 +142,7 @@ def _bilinear(h, cell, x, y):
     return top * (1.0 - ty) + bot * ty
 
 
-@njit(cache=True)
+@njit_cached()
 def _mark_support(mask, cell, x, y):
     """Mark the (up to) four cells the bilinear sample at (x, y) reads."""
     n = mask.shape[0]
@@ -153,7 +153,7 @@ def _mark_support(mask, cell, x, y):
     mask[i, j] = mask[i, j + 1] = mask[i + 1, j] = mask[i + 1, j + 1] = True
 
 
-@njit(cache=True)
+@njit_cached()
 def _crop_kernel(h, cell, ex, ey, heading, u0, du, v0, dv, na, nl, wx0, wy0, wx1, wy1, back, sensor_h, step,
                  margin, fill, out_h, out_valid, support):
     """Sample the crop into out_h / out_valid; if ``support`` has a non-empty shape, mark the cells read.

@@ -38,13 +38,13 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-from numba import njit
 
 from pbdata.generators.minislope import MiniSlopeConfig, make_world, sample_action, scoop
 from pbdata.loaders.scans.errors import ScanError
 from pbdata.loaders.scans.formats import write_points
 from pbdata.loaders.scans.grid import DEFAULT_GRID
 from pbdata.loaders.scans.manifest import MANIFEST, REQUIRED_COLUMNS
+from pbdata.paths import njit_cached
 from pbdata.schema import CropGrid
 from pbdata.store import Store
 
@@ -118,7 +118,7 @@ def crop_field(height_m: np.ndarray, transform: np.ndarray, grid: CropGrid = DEF
     return HeightField(np.asarray(height_m, np.float64), origin, grid.du_m * u_hat, grid.dv_m * v_hat)
 
 
-@njit(cache=True)
+@njit_cached()
 def _height(h, inv, ox, oy, x, y):
     """Bilinear height at world (x, y); NaN off the grid or next to a hole."""
     fi = inv[0, 0] * (x - ox) + inv[0, 1] * (y - oy)
@@ -135,7 +135,7 @@ def _height(h, inv, ox, oy, x, y):
     return a * (1.0 - ti) + b * ti
 
 
-@njit(cache=True)
+@njit_cached()
 def _cast(h, inv, ox, oy, sx, sy, sz, dirs, zmin, zmax, step, max_range, out_t):
     """Range of each ray's first crossing of the height field into out_t (NaN: no hit)."""
     for r in range(dirs.shape[0]):
