@@ -62,9 +62,7 @@ def test_a_checkout_keeps_its_folders_and_pbbench_home_moves_the_outputs(tmp_pat
     home, runs = tmp_path / "home", tmp_path / "elsewhere"
     cases = [{}, {"PBBENCH_HOME": str(home)}, {"PBBENCH_HOME": str(home), "PBBENCH_RUNS": str(runs)}]
     env = os.environ | {"PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    r = subprocess.run([sys.executable, "-c", FOLDERS, json.dumps(cases)], cwd=tmp_path, env=env, capture_output=True,
-                       text=True)
-    assert r.returncode == 0, r.stderr[-2000:]
+    r = _check([sys.executable, "-c", FOLDERS, json.dumps(cases)], cwd=tmp_path, env=env)
     repo, boards = str(REPO), str(REPO / "leaderboards")
     assert json.loads(r.stdout) == [[repo, str(REPO / "runs"), boards, boards],
                                     [repo, str(home / "runs"), str(home / "leaderboards"), boards],
@@ -72,7 +70,7 @@ def test_a_checkout_keeps_its_folders_and_pbbench_home_moves_the_outputs(tmp_pat
     assert list(tmp_path.iterdir()) == []
 
 
-def test_an_installed_package_never_writes_into_itself(monkeypatch, tmp_path):
+def test_an_installed_package_never_writes_into_itself(monkeypatch):
     """With no checkout around the code, a leaderboard aimed inside the package is refused before
     anything is written."""
     from pbbench import leaderboard as lb
@@ -97,6 +95,12 @@ def _snapshot(root: Path) -> dict[str, tuple[int, int]]:
     return out
 
 
+def _check(cmd: list[str], **kw) -> subprocess.CompletedProcess:
+    r = subprocess.run(cmd, capture_output=True, text=True, **kw)
+    assert r.returncode == 0, f"{' '.join(cmd[:4])} ... exited {r.returncode}:\n{r.stderr[-2000:]}"
+    return r
+
+
 @pytest.fixture(scope="module")
 def installed(tmp_path_factory) -> dict:
     """The wheel built from a copy of the sources, installed with torch==2.13.0 (local disk) and its
@@ -109,18 +113,17 @@ def installed(tmp_path_factory) -> dict:
             shutil.copytree(REPO / name, src / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
         else:
             shutil.copy2(REPO / name, src / name)
-    subprocess.run([sys.executable, "-m", "build", "--outdir", str(tmp / "dist"), str(src)], check=True,
-                   capture_output=True)
+    _check([sys.executable, "-m", "build", "--outdir", str(tmp / "dist"), str(src)])
     (wheel,) = (tmp / "dist").glob("*.whl")
     (tmp / "home").mkdir()
     venv = tmp / "venv"
-    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True)
+    _check([sys.executable, "-m", "venv", "--without-pip", str(venv)])
     python = venv / "bin" / "python"
     # --no-compile: byte-compiling torch's whole tree costs more than the modules a run imports; the runs
     # below keep the .pyc they write under PYTHONPYCACHEPREFIX, outside the venv, and share them
     pip = [sys.executable, "-m", "pip", "--python", str(python), "install", "-q", "--no-compile"]
-    subprocess.run([*pip, "torch==2.13.0"], check=True, capture_output=True)
-    subprocess.run([*pip, str(wheel)], check=True, capture_output=True)
+    _check([*pip, "torch==2.13.0"])
+    _check([*pip, str(wheel)])
     drop = ("PYTHONPATH", "PBBENCH_RUNS", "PBBENCH_HOME", "PBBENCH_COMMIT", "NUMBA_CACHE_DIR", "VIRTUAL_ENV",
             "PYTHONDONTWRITEBYTECODE")
     env = {k: v for k, v in os.environ.items() if k not in drop}
@@ -142,10 +145,7 @@ def test_wheel_holds_the_code_and_the_committed_leaderboards(installed):
 
 
 def _pbbench(installed, args, cwd, **env):
-    r = subprocess.run([str(installed["venv"] / "bin" / "pbbench"), *args], cwd=cwd, env=installed["env"] | env,
-                       capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr[-2000:]
-    return r
+    return _check([str(installed["venv"] / "bin" / "pbbench"), *args], cwd=cwd, env=installed["env"] | env)
 
 
 PROBE = """
@@ -162,9 +162,7 @@ def test_installed_package_writes_under_the_working_folder_and_reads_its_leaderb
     """Without $PBBENCH_HOME, runs/ and leaderboards/ are folders of the working directory; the committed
     leaderboards are read from the installed package; numba caches under the user's cache folder."""
     before = _snapshot(installed["venv"])
-    r = subprocess.run([str(installed["python"]), "-c", PROBE], cwd=tmp_path, env=installed["env"],
-                       capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr[-2000:]
+    r = _check([str(installed["python"]), "-c", PROBE], cwd=tmp_path, env=installed["env"])
     got = json.loads(r.stdout)
     site = next((installed["venv"] / "lib").glob("python3*/site-packages"))
     assert Path(got["package"]).parent == site / "pbbench"
@@ -183,8 +181,9 @@ def test_installed_table1_smoke_from_an_empty_folder_writes_under_pbbench_home(i
     leaderboard, checkpoints and results there; the folder and the venv are unchanged.
 
     $PBBENCH_HOME holds table1's smoke panels, made by this tree in the root test_runner.py shares (the
-    same stores, by content hash, the wheel would make): generating them from the wheel compiles
-    every numba kernel anew for its paths (~60 s CPU, test_installed_table1_smoke_generates_its_panels)."""
+    generator's content hashes are golden, test_portable_data.py): generating them from the wheel
+    compiles every numba kernel anew for the installed paths, ~60 s of CPU more (the slow
+    test_installed_table1_smoke_generates_its_panels_in_an_empty_folder does it)."""
     root = tmp_path_factory.getbasetemp() / "bench"
     ctx = RunContext(scale="smoke", root=root, progress=False)
     home, cwd = tmp_path / "home", tmp_path / "cwd"
