@@ -12,7 +12,7 @@ import pbbench
 from pbbench import runner, tables
 from pbbench.context import RunContext, check_device
 from pbbench.errors import PbbenchError, RunError
-from pbbench.train import measure_data_speed, measure_train_speed
+from pbbench.train import ddp, measure_data_speed, measure_train_speed
 from pbdata.errors import PbdataError
 from pbdata.generators import mpm
 from pbdata.generators.minislope import perf as minislope_perf
@@ -42,6 +42,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="same as --store mpm=PATH (default data/mpm.zarr at paper scale)")
     run.add_argument("--data-seed", type=_non_negative, default=0,
                      help="seed of the MiniSlope panels generated under runs/ (default 0; not 0: results go under runs/)")
+    run.add_argument("--ddp", action="store_true",
+                     help="train with torch DistributedDataParallel in the processes `torchrun --nproc-per-node N` "
+                          "starts (gloo on CPU, NCCL on CUDA); rank 0 alone writes (docs/training-ddp.md)")
     run.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
     perf = sub.add_parser("perf", help="measure throughput; ratios are to ceilings measured in the same run")
@@ -97,9 +100,14 @@ def _run(args: argparse.Namespace) -> int:
         stores["mpm"] = args.mpm_store
     check_device(args.device)  # before any data, checkpoint or leaderboard is written
     command = "pbbench " + " ".join(args.argv)  # the exact command, for provenance
-    for path in runner.run(args.name, scale=args.scale, seeds=args.seeds, device=args.device,
+    try:
+        paths = runner.run(args.name, scale=args.scale, seeds=args.seeds, device=args.device,
                            progress=not args.no_progress, command=command, jobs=args.jobs,
-                           data_dir=args.data, stores=stores, data_seed=args.data_seed):
+                           data_dir=args.data, stores=stores, data_seed=args.data_seed, ddp=args.ddp)
+    finally:
+        if args.ddp:
+            ddp.close()
+    for path in paths:  # rank 0's: the other ranks write nothing
         print(path)
     return 0
 

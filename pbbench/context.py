@@ -23,6 +23,7 @@ from pbbench.leaderboard import REPO, RUNS, output_dir
 from pbbench.protocols import require_store
 from pbbench.scales import run_scale
 from pbbench.train import TrainConfig, key_of, load_or_train
+from pbbench.train.ddp import agree, init, is_writer, rank, rank0_first, world_size
 from pbdata import generate
 from pbdata.dataset import TransitionView
 from pbdata.errors import PbdataError, StoreError
@@ -81,11 +82,17 @@ class RunContext:
     (`--data DIR`); none is generated: a missing one is an error."""
     store_paths: Mapping[str, Path] = dataclasses.field(default_factory=dict)
     """The user's stores one by one, name -> path (`--store NAME=PATH`, `--mpm-store`); before ``data_dir``."""
+    ddp: bool = False
+    """Train with DistributedDataParallel across the processes torchrun started (`--ddp`,
+    docs/training-ddp.md): every rank runs the recipes; rank 0 alone writes stores, caches and tables."""
 
     def __post_init__(self) -> None:
         self.scale = Scale.parse(self.scale)
         self.settings = run_scale(self.scale)
         self.root = Path(self.root)
+        if self.ddp:  # join torchrun's process group; on CUDA each rank takes its LOCAL_RANK's GPU
+            self.device = init(self.device)
+            self.progress = self.progress and is_writer()
         self.device = device_key(self.device)  # one name per device in every cache key
         self.data_dir = Path(self.data_dir) if self.data_dir is not None else None
         unknown = sorted(set(self.store_paths) - set(STORE_NAMES))
@@ -154,7 +161,14 @@ class RunContext:
                                "config")
 
     def store(self, panel: str) -> Store:
-        """The MiniSlope panel store: the user's when given, else generated (or resumed) here on first use."""
+        """The MiniSlope panel store: the user's when given, else generated (or resumed) here on first use.
+
+        Under DDP rank 0 opens or generates it first, then the other ranks open what it made (on every
+        call: ranks may hold different stores open, a nested call on rank 0 opening more)."""
+        rank0_first(lambda: self._open_panel(panel))
+        return self._stores[panel]
+
+    def _open_panel(self, panel: str) -> None:
         if panel not in self._stores:
             needed_by = f"panel {panel!r} of `pbbench run`"
             user = self.user_path(panel)
@@ -171,12 +185,19 @@ class RunContext:
                 if store is not None:  # a foreign store here would otherwise be resumed or scored
                     require_store(store, plan.generator, needed_by, whole=False)
                 if not complete:
+                    self._rank0_writes(path)
                     store = generate.run(plan, path, mode="resume" if path.exists() else "create", progress=self.progress)
                 require_store(store, plan.generator, needed_by)
                 self._sources[panel] = "generated"
             self._check_world(panel, store)
             self._stores[panel] = store
-        return self._stores[panel]
+
+    def _rank0_writes(self, path: Path) -> None:
+        """Raise on a DDP rank other than 0 about to write ``path``: rank 0 made it, so this rank
+        does not see rank 0's files."""
+        if not is_writer():
+            raise RunError(f"{path}: DDP rank {rank()} finds this store incomplete after rank 0 made it; every rank "
+                           "needs the same filesystem (runs/ and the stores), e.g. a shared mount on every node")
 
     def data_provenance(self) -> dict[str, dict[str, Any]]:
         """Every store this run opened: path, content hash, made here or the user's, its scale and seed."""
@@ -218,7 +239,11 @@ class RunContext:
         """table5's store: the user's scan store if given (`pbdata import-scans`; `--store scans=PATH` or
         ``<data_dir>/scans.zarr``), else the simulated-scanner set: the first ``settings.scan_segments`` sequential
         MiniSlope episodes rendered by `pbdata render-scans` (seed ``data_seed``) and imported, under
-        ``runs/data/<scale>/`` (built once, then reused)."""
+        ``runs/data/<scale>/`` (built once, then reused); under DDP rank 0 first."""
+        rank0_first(self._open_scans)
+        return self._stores["scans"]
+
+    def _open_scans(self) -> None:
         if "scans" not in self._stores:
             user = self.user_path("scans")
             if user is not None:
@@ -232,6 +257,7 @@ class RunContext:
                 except PbdataError:
                     store, complete = None, False
                 if not complete:
+                    self._rank0_writes(path)
                     seq = self.store("sequential")
                     if not (base / render.MANIFEST).is_file():
                         render.render_store(seq.path, base, seed=self.data_seed, max_segments=self.settings.scan_segments,
@@ -241,7 +267,6 @@ class RunContext:
                 require_store(store, "scans", "table5")
                 self._sources["scans"] = "generated"
             self._stores["scans"] = store
-        return self._stores["scans"]
 
     def real_description(self) -> str:
         """What table5's data are, in words, for its leaderboard title."""
@@ -273,7 +298,8 @@ class RunContext:
     # ------------------------------------------------------------ training
     def train_config(self, seed: int, **overrides):
         scale = self.epoch_scale if self.epoch_scale is not None else self.settings.epoch_scale
-        return TrainConfig(seed=seed, device=self.device, epoch_scale=scale, **overrides)
+        ddp = {"ddp_world_size": world_size()} if self.ddp else {}
+        return TrainConfig(seed=seed, device=self.device, epoch_scale=scale, **ddp, **overrides)
 
     def trained(self, panel: str, split: str, seed: int, window: str = "all", k: int = 3,
                 models: Sequence[str] = ("local", "pilebelief", "convgru", "transformer"), **overrides) -> dict:
@@ -290,12 +316,20 @@ class RunContext:
     def cached(self, name: str, parts: Sequence[Any], compute: Callable[[], dict]) -> dict:
         """JSON result of ``compute`` stored under a key of ``parts`` and the device; reused when present.
 
-        The device is part of every key: results computed on a CPU are never reported as a GPU run's.
+        The device is part of every key: results computed on a CPU are never reported as a GPU run's;
+        so is the DDP world size when above 1 (its models differ from one process's in rounding).
+        Under DDP rank 0's cached result holds on every rank, and rank 0 alone writes.
         """
-        path = self.root / self.scale / "results" / f"{name}-{key_of(*parts, self.device)}.json"
-        if path.exists():
+        ddp = (("ddp_world_size", world_size()),) if self.ddp and world_size() > 1 else ()
+        path = self.root / self.scale / "results" / f"{name}-{key_of(*parts, self.device, *ddp)}.json"
+        if self.ddp:  # every rank takes rank 0's answer, so all compute (and train) together or none
+            if (text := agree(path.read_text() if path.exists() else None)) is not None:
+                return json.loads(text)
+        elif path.exists():
             return json.loads(path.read_text())
         result = compute()
+        if not is_writer():
+            return result
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".partial")
         tmp.write_text(json.dumps(result, default=float))

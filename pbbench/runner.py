@@ -16,27 +16,36 @@ from pathlib import Path
 from pbbench import claims, figures
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
+from pbbench.errors import RunError
 from pbbench.scales import run_scale
 from pbbench.tables import FIGURES, MINISLOPE_NAMES, SIGNAL_PANELS, TABLES
+from pbbench.train.ddp import is_writer
 from pbdata.generators.minislope import signal as sig
 
 
 def figure(name: str, ctx: RunContext, command: str) -> list[Path]:
     """Data figures: the ambiguity pair (Fig. 1) and a terrain transition (Fig. 5b style)."""
     out = ctx.output_dir() / "figures"
+    store = ctx.store("ambiguity" if name == "fig-ambiguity" else "sequential")
+    if not is_writer():  # another DDP rank: it opened the store with rank 0; rank 0 draws
+        return []
     if name == "fig-ambiguity":
-        return figures.ambiguity(ctx.store("ambiguity"), out / "fig1_ambiguity", command)
-    return figures.terrain_transition(ctx.store("sequential"), out / "fig5b_terrain_transition", command)
+        return figures.ambiguity(store, out / "fig1_ambiguity", command)
+    return figures.terrain_transition(store, out / "fig5b_terrain_transition", command)
 
 
-def signal(ctx: RunContext, command: str, commit: str) -> Path:
+def signal(ctx: RunContext, command: str, commit: str) -> Path | None:
     """The signal report of every matched panel at this scale (``pbdata.generators.minislope.signal``):
-    ``signal.md`` and ``signal.json`` with provenance, beside the leaderboards."""
+    ``signal.md`` and ``signal.json`` with provenance, beside the leaderboards (None on a DDP rank
+    other than 0, which only opens the stores with rank 0)."""
+    stores = {p: ctx.store(p) for p in SIGNAL_PANELS}  # on every rank: opening a store is a DDP collective
+    if not is_writer():
+        return None
     out = ctx.output_dir()
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    reports = {p: sig.signal_report(ctx.store(p)) for p in SIGNAL_PANELS}
-    prov = lb.provenance(command, {p: ctx.store(p).content_hash for p in SIGNAL_PANELS}, {"scale": ctx.scale}, (),
+    reports = {p: sig.signal_report(s) for p, s in stores.items()}
+    prov = lb.provenance(command, {p: s.content_hash for p, s in stores.items()}, {"scale": ctx.scale}, (),
                          "cpu", time.time() - t0, ctx.scale, title="Signal in the MiniSlope matched panels", commit=commit)
     parts = ["# Signal in the MiniSlope matched panels", "", sig.__doc__.split("\n\n", 1)[1].strip(), ""]
     parts += [sig.format_report(r, f"{p} (data seed {ctx.data_seed})", gated=p != "revisit") for p, r in reports.items()]
@@ -90,7 +99,7 @@ def _parallel(names: Sequence[str], ctx: RunContext, jobs: int) -> dict:
 
 def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str = "cpu", progress: bool = True,
         command: str | None = None, root: Path | None = None, jobs: int = 1, data_dir: Path | None = None,
-        stores: Mapping[str, Path] | None = None, data_seed: int = 0) -> list[Path]:
+        stores: Mapping[str, Path] | None = None, data_seed: int = 0, ddp: bool = False) -> list[Path]:
     """Run one table (or ``all``) and write its leaderboard; return the written paths.
 
     data_dir / stores: the user's stores (``RunContext.data_dir`` / ``store_paths``); with them, or a
@@ -100,29 +109,39 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
     jobs > 1 trains and evaluates the (group, seed) tasks of ``JOB_GROUPS`` in that many
     processes first; the tables are then assembled from the caches, and their provenance
     gives the workers' wall times and the whole invocation's.
+
+    ddp: this process is one rank of a torchrun launch (``RunContext.ddp``): the models train with
+    DistributedDataParallel; every rank runs every recipe, rank 0 alone writes (and returns paths).
     """
+    if ddp and jobs > 1:
+        raise RunError("--ddp and --jobs both start processes; pass one (torchrun --nproc-per-node N sets DDP's)")
     # `all` is the MiniSlope set; the MPM tables need the GPU collection and table5 scan data: they run by name
     names: Sequence[str] = ("signal",) + MINISLOPE_NAMES + FIGURES + ("claims",) if name == "all" else (name,)
     n_seeds = seeds if seeds is not None else run_scale(scale).seeds
     kw = {"root": root} if root is not None else {}
     ctx = RunContext(scale=scale, seeds=tuple(range(n_seeds)), device=device, progress=progress, data_dir=data_dir,
-                     store_paths=dict(stores or {}), data_seed=data_seed, **kw)
+                     store_paths=dict(stores or {}), data_seed=data_seed, ddp=ddp, **kw)
     commit = lb.git_commit()  # the code that does the work, not whatever HEAD is when it ends
     t_start = time.time()
     workers = _parallel(names, ctx, jobs) if jobs > 1 else None
     paths = []
+    writer = is_writer()  # every process but DDP ranks other than 0
     for n in names:
         if n == "signal":
-            paths.append(signal(ctx, command or f"pbbench run signal --scale {scale}", commit))
+            if (path := signal(ctx, command or f"pbbench run signal --scale {scale}", commit)) is not None:
+                paths.append(path)
             continue
         if n == "claims":  # from the leaderboards just written (or committed) at this scale
-            paths.append(claims.write(ctx.output_dir(), command or f"pbbench run claims --scale {scale}"))
+            if writer:
+                paths.append(claims.write(ctx.output_dir(), command or f"pbbench run claims --scale {scale}"))
             continue
         if n in FIGURES:
             paths += figure(n, ctx, command or f"pbbench run {n} --scale {scale}")
             continue
         t0 = time.time()
         rows, meta = TABLES[n](ctx)
+        if not writer:  # it trained and evaluated with rank 0; rank 0 writes the table
+            continue
         prov = lb.provenance(command or f"pbbench run {n} --scale {scale} --seeds {n_seeds} --device {device}",
                              meta["datasets"], meta.get("config", {"train": ctx.train_config(0).to_dict(), "scale": scale}),
                              ctx.seeds, device, time.time() - t0, scale, title=meta["title"], commit=commit)

@@ -5,6 +5,8 @@
 - ``losses``: the world models' loss and the decision head's;
 - ``stages``: the world models' three stages, ``train_models`` and ``load_or_train``;
 - ``checkpoint``: checkpoint files and the cache key;
+- ``ddp``: the stages in several processes with DistributedDataParallel (``torchrun``): each rank
+  takes its part of every batch; weights equal the one-process run's up to summation order;
 - ``ablation``, ``mpm``, ``decision_head``: the information-ablation arms, one MPM fold,
   the candidate-scoring head;
 - ``speed``: training throughput (``pbbench perf train``).
@@ -20,7 +22,7 @@ from pbbench.train.checkpoint import CHECKPOINT_FORMAT, key_of, load_checkpoint,
 from pbbench.train.config import TrainConfig, configure_torch, derive_seed, seeded_model
 from pbbench.train.data import TensorData, group_batches, record_batches
 from pbbench.train.decision_head import calibrate, train_decision_head
-from pbbench.train.losses import decision_loss, height_l1, loss_terms, matched_loss, outcome_l1
+from pbbench.train.losses import decision_loss, height_l1, loss_counts, loss_terms, matched_loss, outcome_l1
 from pbbench.train.mpm import train_fold
 from pbbench.train.speed import measure_data_speed, measure_train_speed
 from pbbench.train.stages import (
@@ -39,7 +41,7 @@ from pbbench.train.stages import (
 __all__ = [
     "TrainConfig", "configure_torch", "derive_seed", "seeded_model",
     "TensorData", "group_batches", "record_batches",
-    "decision_loss", "height_l1", "loss_terms", "matched_loss", "outcome_l1",
+    "decision_loss", "height_l1", "loss_counts", "loss_terms", "matched_loss", "outcome_l1",
     "FrozenCache", "adamw", "exposed_events", "local_step", "residual_step", "rollout_step",
     "train_local", "train_history", "train_models", "load_or_train",
     "CHECKPOINT_FORMAT", "key_of", "load_checkpoint", "save_checkpoint",

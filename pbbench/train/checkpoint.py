@@ -19,6 +19,7 @@ import torch
 from pbbench.models import HISTORY_MODELS, LocalPrior, WorldModel, build_model
 from pbbench.models.local import LocalConfig
 from pbbench.train.config import TrainConfig
+from pbbench.train.ddp import is_writer
 
 CHECKPOINT_FORMAT = "pbbench-checkpoint/1"
 
@@ -30,8 +31,12 @@ def key_of(*parts: Any) -> str:
 
 def save_checkpoint(path: str | Path, model: WorldModel, cfg: TrainConfig | None = None,
                     extra: Mapping[str, Any] | None = None) -> Path:
-    """Write model weights with everything needed to rebuild it (nanoGPT style)."""
+    """Write model weights with everything needed to rebuild it (nanoGPT style).
+
+    Under DDP only rank 0 writes; the other ranks hold the same weights and return the path."""
     path = Path(path)
+    if not is_writer():
+        return path
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
         "format": CHECKPOINT_FORMAT,

@@ -74,6 +74,10 @@ class TrainConfig(Config):
     """Transition point of the smooth-L1 outcome loss [normalised units]."""
     epoch_scale: float = 1.0
     """Multiplies every stage's epochs (at least one each) for smoke runs, e.g. 0.05."""
+    ddp_world_size: int = 1
+    """Processes of a DistributedDataParallel run (``torchrun``, pbbench.train.ddp) that split every
+    batch between them; 1: one process. The weights equal a one-process run's up to float
+    summation order, not bit for bit, so a value above 1 enters the cache keys."""
     cache: bool = True
     """Reuse frozen-prior outputs and parameter-free reads across epochs (same results, faster)."""
     log_every: int = 0
@@ -91,7 +95,7 @@ class TrainConfig(Config):
         for name in ("local_epochs", "residual_epochs", "rollout_epochs", "num_threads", "log_every"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("batch_size", "groups_per_update"):
+        for name in ("batch_size", "groups_per_update", "ddp_world_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if len(self.outcome_scales) != 4 or not all(c > 0 for c in self.outcome_scales):
@@ -119,7 +123,8 @@ class TrainConfig(Config):
         return d
 
 
-KEY_OPTIONAL_FIELDS = ("outcome_scales", "height_loss_scale_m")  # added with the MPM protocol
+KEY_OPTIONAL_FIELDS = ("outcome_scales", "height_loss_scale_m",  # added with the MPM protocol
+                       "ddp_world_size")  # added with DDP training
 _DEFAULTS = {f: TrainConfig().to_dict()[f] for f in KEY_OPTIONAL_FIELDS}
 
 

@@ -12,6 +12,8 @@ Weight decay 1e-4, gradient-norm clip 5, identical budgets for every history mod
 outputs, and PileBelief's parameter-free evidence reads of measured histories, are computed
 once per record and reused every epoch (``FrozenCache``). ``train_models`` runs the stages for
 a config; ``load_or_train`` reuses their checkpoints when the same data and config made them.
+With ``TrainConfig.ddp_world_size`` > 1 each stage runs in that many processes (``ddp.Shard``):
+every rank draws the same batches and trains on its part of each.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from pbbench.models import (
 from pbbench.train.checkpoint import key_of, load_checkpoint, save_checkpoint
 from pbbench.train.config import TrainConfig, configure_torch, derive_seed, seeded_model
 from pbbench.train.data import TensorData, group_batches, record_batches
+from pbbench.train.ddp import Shard, agree, is_writer
 from pbbench.train.losses import loss_terms
 from pbdata.dataset import TransitionView
 from pbdata.store import Store
@@ -106,25 +109,49 @@ def _optimise(loss: torch.Tensor, params: Sequence[torch.nn.Parameter], opt: tor
     opt.step()
 
 
-def local_step(model: WorldModel, batch: Mapping[str, torch.Tensor], opt: torch.optim.Optimizer,
-               cfg: TrainConfig) -> dict[str, float]:
-    """One stage-one update of the local prior on ``batch``."""
+def _run_terms(fn, model: WorldModel, batch: Mapping[str, torch.Tensor], cfg: TrainConfig, shard: Shard | None,
+               *args) -> dict[str, torch.Tensor]:
+    """Loss terms of ``fn`` on ``batch``: directly, or through ``shard``'s DDP module (global divisors)."""
+    return fn(model, batch, cfg, *args) if shard is None else shard.terms(fn, model, batch, cfg, *args)
+
+
+def _report(terms: Mapping[str, torch.Tensor], shard: Shard | None) -> dict[str, float]:
+    """Loss terms as floats; of the global batch under DDP."""
+    return {k: float(v.detach()) for k, v in terms.items()} if shard is None else shard.mean(terms)
+
+
+def local_terms(model: WorldModel, batch: Mapping[str, torch.Tensor], cfg: TrainConfig,
+                counts: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Stage-one loss terms of the local prior on ``batch`` (counts: ``loss_terms``'s divisors)."""
     out = model.prior(obs_from_batch(batch), batch["action"])
-    terms = loss_terms(out.delta_m, out.outcome_norm, batch, model.prior, cfg)
+    return loss_terms(out.delta_m, out.outcome_norm, batch, model.prior, cfg, counts)
+
+
+def local_step(model: WorldModel, batch: Mapping[str, torch.Tensor], opt: torch.optim.Optimizer,
+               cfg: TrainConfig, shard: Shard | None = None) -> dict[str, float]:
+    """One stage-one update of the local prior on ``batch`` (under DDP: this rank's part)."""
+    terms = _run_terms(local_terms, model, batch, cfg, shard)
     _optimise(terms["total"], list(model.prior.parameters()), opt, cfg)
-    return {k: float(v.detach()) for k, v in terms.items()}
+    return _report(terms, shard)
+
+
+def residual_terms(model: WorldModel, batch: Mapping[str, torch.Tensor], cfg: TrainConfig,
+                   local: LocalOutput | None = None, reads: Mapping[str, torch.Tensor] | None = None,
+                   counts: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Stage-two loss terms (frozen prior, measured histories); caches optional."""
+    obs = obs_from_batch(batch)
+    belief = None if reads is not None else model.belief_from_batch(batch)
+    delta, outcome_norm, _ = model.predict_normalised(obs, batch["action"], belief, local, reads)
+    return loss_terms(delta, outcome_norm, batch, model.prior, cfg, counts)
 
 
 def residual_step(model: WorldModel, batch: Mapping[str, torch.Tensor], opt: torch.optim.Optimizer,
                   cfg: TrainConfig, local: LocalOutput | None = None,
-                  reads: Mapping[str, torch.Tensor] | None = None) -> dict[str, float]:
+                  reads: Mapping[str, torch.Tensor] | None = None, shard: Shard | None = None) -> dict[str, float]:
     """One stage-two update (frozen prior) on measured histories; caches optional."""
-    obs = obs_from_batch(batch)
-    belief = None if reads is not None else model.belief_from_batch(batch)
-    delta, outcome_norm, _ = model.predict_normalised(obs, batch["action"], belief, local, reads)
-    terms = loss_terms(delta, outcome_norm, batch, model.prior, cfg)
+    terms = _run_terms(residual_terms, model, batch, cfg, shard, local, reads)
     _optimise(terms["total"], model.residual_parameters(), opt, cfg)
-    return {k: float(v.detach()) for k, v in terms.items()}
+    return _report(terms, shard)
 
 
 def exposed_events(model: WorldModel, batch: Mapping[str, torch.Tensor],
@@ -166,18 +193,25 @@ def exposed_events(model: WorldModel, batch: Mapping[str, torch.Tensor],
     return out, belief
 
 
-def rollout_step(model: WorldModel, batch: Mapping[str, torch.Tensor], opt: torch.optim.Optimizer,
-                 cfg: TrainConfig, local: LocalOutput | None = None,
-                 last_local: LocalOutput | None = None) -> dict[str, float]:
-    """One stage-three update: the latest history event is the model's own detached prediction."""
+def rollout_terms(model: WorldModel, batch: Mapping[str, torch.Tensor], cfg: TrainConfig,
+                  local: LocalOutput | None = None, last_local: LocalOutput | None = None,
+                  counts: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """Stage-three loss terms: the latest history event is the model's own detached prediction."""
     events, belief = exposed_events(model, batch, last_local)
     if model.learned_writes:  # the history encoding needs gradients: write again, tracked
         belief = model.init_belief(batch["height_m"].shape[0], batch["height_m"].device, track_height=False)
         belief = model.write_events(belief, events)
     delta, outcome_norm, _ = model.predict_normalised(obs_from_batch(batch), batch["action"], belief, local)
-    terms = loss_terms(delta, outcome_norm, batch, model.prior, cfg)
+    return loss_terms(delta, outcome_norm, batch, model.prior, cfg, counts)
+
+
+def rollout_step(model: WorldModel, batch: Mapping[str, torch.Tensor], opt: torch.optim.Optimizer,
+                 cfg: TrainConfig, local: LocalOutput | None = None,
+                 last_local: LocalOutput | None = None, shard: Shard | None = None) -> dict[str, float]:
+    """One stage-three update: the latest history event is the model's own detached prediction."""
+    terms = _run_terms(rollout_terms, model, batch, cfg, shard, local, last_local)
     _optimise(terms["total"], model.residual_parameters(), opt, cfg)
-    return {k: float(v.detach()) for k, v in terms.items()}
+    return _report(terms, shard)
 
 
 # --------------------------------------------------------------------------- loops
@@ -193,7 +227,7 @@ def _mean(rows: list[dict[str, float]]) -> dict[str, float]:
 
 
 def _log(cfg: TrainConfig, name: str, stage: str, epoch: int, n: int, terms: dict[str, float], t0: float) -> None:
-    if cfg.log_every and ((epoch + 1) % cfg.log_every == 0 or epoch + 1 == n):
+    if cfg.log_every and is_writer() and ((epoch + 1) % cfg.log_every == 0 or epoch + 1 == n):  # DDP: rank 0 logs
         print(f"{name:<12} {stage:<8} epoch {epoch + 1:>3}/{n}  loss {terms['total']:.4f}  "
               f"(dH {terms['height']:.4f}  r {terms['outcome']:.4f}  matched {terms['matched']:.4f})  "
               f"{time.perf_counter() - t0:.0f} s", flush=True)
@@ -209,9 +243,12 @@ def train_local(data: TensorData, cfg: TrainConfig) -> tuple[LocalModel, list[di
     model.train()
     opt = adamw(model.prior.parameters(), cfg.local_lr, cfg)
     rng = np.random.default_rng(derive_seed(cfg.seed, "local", "batches"))
+    shard = Shard.of(cfg, model, data.tensors["matched_group"].cpu().numpy())
+    part = shard.part if shard else (lambda b: b)  # DDP: this rank's rows of each global batch
     history, n, t0 = [], cfg.epochs("local"), time.perf_counter()
     for epoch in range(n):
-        rows = [local_step(model, data.rows(b), opt, cfg) for b in record_batches(len(data), cfg.batch_size, rng)]
+        rows = [local_step(model, data.rows(part(b)), opt, cfg, shard)
+                for b in record_batches(len(data), cfg.batch_size, rng)]
         history.append(_mean(rows))
         _log(cfg, "local", "local", epoch, n, history[-1], t0)
     model.eval()
@@ -227,6 +264,8 @@ def train_history(name: str, prior: LocalPrior, data: TensorData,
     params = model.residual_parameters()
     groups = data.tensors["matched_group"].cpu().numpy()
     cache = FrozenCache(model, data) if cfg.cache else None
+    shard = Shard.of(cfg, model, groups)
+    part = shard.part if shard else (lambda b: b)  # DDP: this rank's rows of each global batch
     history, t0 = [], time.perf_counter()
 
     opt = adamw(params, cfg.residual_lr, cfg)
@@ -237,10 +276,10 @@ def train_history(name: str, prior: LocalPrior, data: TensorData,
         for i, b in enumerate(group_batches(groups, cfg.groups_per_update, rng, cfg.batch_size)):
             mode = ("dense", "sparse")[i % 2]  # alternating reads of the same evidence (App. A.3)
             model.set_read_mode(mode)
-            idx = torch.as_tensor(b, device=cfg.device)
+            idx = torch.as_tensor(part(b), device=cfg.device)
             local = cache.local_rows(idx) if cache else None
             reads = cache.read_rows(idx, mode) if cache else None
-            rows.append(residual_step(model, data.rows(idx), opt, cfg, local, reads))
+            rows.append(residual_step(model, data.rows(idx), opt, cfg, local, reads, shard))
         history.append(_mean(rows))
         _log(cfg, name, "residual", epoch, n, history[-1], t0)
 
@@ -251,10 +290,10 @@ def train_history(name: str, prior: LocalPrior, data: TensorData,
     for epoch in range(n):
         rows = []
         for b in group_batches(groups, cfg.groups_per_update, rng, cfg.batch_size):
-            idx = torch.as_tensor(b, device=cfg.device)
+            idx = torch.as_tensor(part(b), device=cfg.device)
             local = cache.local_rows(idx) if cache else None
             last = cache.local_rows(idx, last=True) if cache else None
-            rows.append(rollout_step(model, data.rows(idx), opt, cfg, local, last))
+            rows.append(rollout_step(model, data.rows(idx), opt, cfg, local, last, shard))
         history.append(_mean(rows))
         _log(cfg, name, "rollout", epoch, n, history[-1], t0)
     model.eval()
@@ -286,12 +325,13 @@ def load_or_train(store: Store, records: np.ndarray, cfg: TrainConfig, ckpt_root
     loaded from ``ckpt_root/<key>/<model>/seed<seed>/model.pt`` when all are there.
 
     The key hashes the store's content, the records, the window, k and ``cfg.key_dict()``; a
-    missing checkpoint trains every model again and writes all of them.
+    missing checkpoint trains every model again and writes all of them. Under DDP rank 0's key
+    and answer hold on every rank (its device names the key), and rank 0 alone writes.
     """
-    key = key_of(store.content_hash, np.asarray(records).tolist(), window, k, cfg.key_dict())
+    key = agree(key_of(store.content_hash, np.asarray(records).tolist(), window, k, cfg.key_dict()))
     base = Path(ckpt_root) / key
     paths = {m: base / m / f"seed{cfg.seed}" / "model.pt" for m in cfg.models}
-    if all(p.exists() for p in paths.values()):
+    if agree(all(p.exists() for p in paths.values())):
         return {m: load_checkpoint(p, cfg.device)[0] for m, p in paths.items()}
     view = TransitionView(store, records, window=window, k=k)
     return train_models(cfg, TensorData.from_view(view, cfg.device), out_dir=base)
