@@ -136,6 +136,8 @@ def rows(table: str, label: str, per_file: Sequence[Mapping[str, float]]) -> lis
 def committed(table: str, ctx: RunContext) -> tuple[Path, list[dict[str, str]], dict]:
     """(csv path, its rows, its provenance) of the table's committed leaderboard at this scale and data."""
     path = ctx.output_dir() / f"{table}.csv"
+    if not path.is_file() and ctx.output_dir() == lb.LEADERBOARDS:  # installed: the boards the wheel ships
+        path = lb.committed_leaderboards() / f"{table}.csv"
     if not path.is_file():
         return path, [], {}
     with open(path, newline="") as f:
