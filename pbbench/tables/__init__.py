@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
+from pbbench.tables.closed_loop import closed_loop
 from pbbench.tables.minislope import fig_decision, fig_persistence, fig_rollout, table1, table2, table3, table6
 from pbbench.tables.mpm import MPM_TABLES
 from pbbench.tables.real import REAL_TABLES
@@ -23,6 +24,7 @@ TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {
 MINISLOPE_NAMES = tuple(TABLES)
 TABLES.update(MPM_TABLES)  # table4, table7, table8, table9 (Newton/MPM)
 TABLES.update(REAL_TABLES)  # table5 (scan data: --store scans=PATH, else simulated scans)
+TABLES["closed-loop"] = closed_loop  # beyond the paper; not in `all`
 FIGURES = ("fig-ambiguity", "fig-terrain")
 """Data figures drawn from one store each (no training)."""
 NAMES = tuple(TABLES) + FIGURES + ("signal", "claims", "all")
@@ -43,6 +45,7 @@ DESCRIPTIONS = {
     "fig-persistence": "memory structure, revisit, recursive state (Fig. 3; sequential, revisit)",
     "fig-ambiguity": "the ambiguity pair: one view, two outcomes (Fig. 1; ambiguity)",
     "fig-terrain": "a terrain transition before and after a scoop (Fig. 5b style; sequential)",
+    "closed-loop": "closed-loop excavation on held-out piles: each model's decision head vs oracle and random (docs/closed-loop.md)",
     "signal": "hidden-state signal report of the matched panels (signal.md; no training)",
     "claims": "the paper's claims against the leaderboards at this scale (claims.md)",
     "all": "signal, every MiniSlope table and figure, then claims (MPM tables and table5 run by name)",
