@@ -23,8 +23,10 @@ Policies (``Policy``: ``(step) -> candidate index``):
 Per episode (``run_episode``): cumulative realised utility (``pbdata.utility``, from the
 executed scoop's measured outcome, the decision panel's labels), bucket volume per metre of
 travel, force-limit violations (true peak force above the bucket's breakout limit: the lip had
-to lift), failures triggered (localized failure moving more than ``FAILURE_MIN_M3``), and
-decisions/s (scoring plus the simulator, wall clock).
+to lift), failures triggered (localized failure moving more than ``FAILURE_MIN_M3``), per-step
+regret and top-1 against all 7 simulated candidates on the states the policy itself reached
+(the offline decision metrics, on-policy), and decisions/s (the policy plus the dig, wall clock;
+the regret's simulations are not counted).
 """
 
 from __future__ import annotations
@@ -209,20 +211,31 @@ def fit_head(model, train: TransitionView, calibration: TransitionView, seed: in
 
 
 def run_episode(policy: Policy, cfg: MiniSlopeConfig, data_seed: int, episode: int, steps: int,
-                trace: list | None = None) -> dict[str, float]:
+                trace: list | None = None, score_steps: bool = True) -> dict[str, float]:
     """One episode of ``steps`` scoops under ``policy`` on held-out world ``episode``.
 
     Returns utility (sum of realised utility), payload_m3 and travel_m (sums), force_limit_violations
-    and failures (counts), decisions and seconds (wall clock of scoring and simulation).
-    ``trace`` (a list) receives one (Step, chosen index, ScoopResult) per step."""
+    and failures (counts), decisions and seconds (wall clock of the policy and the dig). With
+    ``score_steps`` also regret (sum over steps of the best simulated candidate's utility minus the
+    chosen one's, on the states this policy reached) and top1 (steps that chose a best candidate);
+    those simulations run outside ``seconds``. ``trace`` (a list) receives one (Step, chosen index,
+    ScoopResult) per step."""
     w = held_out_world(cfg, data_seed, episode)
     events: list[dict] = []
     near = None
-    out = {"utility": 0.0, "payload_m3": 0.0, "travel_m": 0.0, "force_limit_violations": 0.0, "failures": 0.0}
+    out = {"utility": 0.0, "payload_m3": 0.0, "travel_m": 0.0, "force_limit_violations": 0.0, "failures": 0.0,
+           "regret": 0.0, "top1": 0.0}
+    scoring_s = 0.0
     t0 = time.perf_counter()
     for t in range(steps):
         step = propose(w, cfg, data_seed, episode, t, near, events)
         j = policy(step)
+        if score_steps:  # on copies: the world stays as it is; the executed j realises u[j] exactly
+            t1 = time.perf_counter()
+            u = candidate_utilities(step)
+            out["regret"] += float(u.max() - u[j])
+            out["top1"] += float(u[j] == u.max())
+            scoring_s += time.perf_counter() - t1
         res, event = execute(step, j)
         a = step.candidates[j]
         events.append(event)
@@ -234,7 +247,7 @@ def run_episode(policy: Policy, cfg: MiniSlopeConfig, data_seed: int, episode: i
         out["failures"] += float(res.failure_volume_m3 > FAILURE_MIN_M3)
         if trace is not None:
             trace.append((step, j, res))
-    out["seconds"] = time.perf_counter() - t0
+    out["seconds"] = time.perf_counter() - t0 - scoring_s
     out["decisions"] = float(steps)
     return out
 
@@ -242,7 +255,8 @@ def run_episode(policy: Policy, cfg: MiniSlopeConfig, data_seed: int, episode: i
 def evaluate(policies: dict[str, Policy], cfg: MiniSlopeConfig, data_seed: int, episodes: Sequence[int],
              steps: int) -> dict[str, dict[str, float]]:
     """{policy: metrics} over ``episodes``: mean per-episode utility, violations and failures,
-    payload per metre over all scoops, decisions/s over all steps."""
+    payload per metre over all scoops; per-step regret and top-1 on the policy's own states,
+    decisions/s over all steps."""
     out = {}
     for name, policy in policies.items():
         eps = [run_episode(policy, cfg, data_seed, e, steps) for e in episodes]
@@ -252,6 +266,8 @@ def evaluate(policies: dict[str, Policy], cfg: MiniSlopeConfig, data_seed: int, 
                      "payload_m3_per_m": total["payload_m3"] / max(total["travel_m"], 1e-9),
                      "force_limit_violations": total["force_limit_violations"] / n,
                      "failures": total["failures"] / n,
+                     "step_regret": total["regret"] / total["decisions"],
+                     "step_top1": total["top1"] / total["decisions"],
                      "decisions_per_s": total["decisions"] / max(total["seconds"], 1e-9),
                      "episodes": float(n), "steps": float(steps)}
     return out

@@ -21,9 +21,11 @@ METRICS = {
     "payload_m3_per_m": "bucket volume per metre of travel over all scoops [m3/m]",
     "force_limit_violations": "scoops per episode whose true peak force exceeded the 70-kN breakout limit",
     "failures": f"scoops per episode whose localized failure moved more than {cl.FAILURE_MIN_M3} m3",
-    "decisions_per_s": "decisions per second, scoring plus the simulator in the loop (wall clock, this machine)",
+    "step_regret": "best simulated candidate's utility minus the chosen one's, per step, on the policy's own states",
+    "step_top1": "share of steps that chose a best simulated candidate",
+    "decisions_per_s": "decisions per second, the policy plus the simulator's dig (wall clock, this machine)",
 }
-RESULT_KEY = "closed-loop-v1"
+RESULT_KEY = "closed-loop-v2"
 """Tag in the result cache key: bump when the protocol's numbers change."""
 
 

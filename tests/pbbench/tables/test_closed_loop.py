@@ -77,6 +77,26 @@ def test_oracle_realises_the_best_simulated_candidate_and_never_less_than_random
     realised = [float(utility(res.outcome, step.candidates[j].to_vector())) for step, j, res in trace]
     np.testing.assert_array_equal(np.float32(realised), np.float32(seen))
     assert out["utility"] == pytest.approx(sum(realised))
+    assert out["regret"] == 0 and out["top1"] == 6
+
+
+def test_step_regret_is_the_best_simulated_utility_minus_the_realised_one():
+    trace = []
+    out = cl.run_episode(cl.RandomPolicy(5), CFG, 0, 4, 6, trace)
+    gaps = []  # the same episode again, every step's candidates simulated before the dig
+
+    random = cl.RandomPolicy(5)
+
+    def policy(step):
+        j = random(step)
+        u = cl.candidate_utilities(step)
+        gaps.append(u.max() - u[j])
+        return j
+
+    again = cl.run_episode(policy, CFG, 0, 4, 6, score_steps=False)
+    realised = [float(utility(res.outcome, step.candidates[j].to_vector())) for step, j, res in trace]
+    assert again["utility"] == out["utility"] == pytest.approx(sum(realised))
+    assert out["regret"] == pytest.approx(sum(gaps)) and out["regret"] > 0
 
 
 def test_episodes_are_deterministic_by_seed():
