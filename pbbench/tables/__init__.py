@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
+from pbbench.tables.drift import DRIFT_DESCRIPTIONS, DRIFT_TABLES
 from pbbench.tables.minislope import fig_decision, fig_persistence, fig_rollout, table1, table2, table3, table6
 from pbbench.tables.mpm import MPM_TABLES
 from pbbench.tables.real import REAL_TABLES
@@ -21,6 +22,7 @@ TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {
     "table1": table1, "table2": table2, "table3": table3, "table6": table6,
     "fig-rollout": fig_rollout, "fig-decision": fig_decision, "fig-persistence": fig_persistence}
 MINISLOPE_NAMES = tuple(TABLES)
+TABLES.update(DRIFT_TABLES)  # drift (beyond the paper; run by name, not in `all`)
 TABLES.update(MPM_TABLES)  # table4, table7, table8, table9 (Newton/MPM)
 TABLES.update(REAL_TABLES)  # table5 (scan data: --store scans=PATH, else simulated scans)
 FIGURES = ("fig-ambiguity", "fig-terrain")
@@ -45,6 +47,7 @@ DESCRIPTIONS = {
     "fig-terrain": "a terrain transition before and after a scoop (Fig. 5b style; sequential)",
     "signal": "hidden-state signal report of the matched panels (signal.md; no training)",
     "claims": "the paper's claims against the leaderboards at this scale (claims.md)",
+    **DRIFT_DESCRIPTIONS,
     "all": "signal, every MiniSlope table and figure, then claims (MPM tables and table5 run by name)",
 }
 """One line per name for `pbbench run --list`."""
