@@ -12,9 +12,12 @@ import pytest
 import torch
 
 from pbbench import runner, tables
+from pbbench.context import RunContext
+from pbbench.data import to_torch
 from pbbench.features import A, L
 from pbbench.models import world_grid
 from pbbench.protocols import drift as dr
+from pbbench.protocols import onestep
 from pbbench.tables import drift as drift_table
 
 
@@ -82,23 +85,52 @@ def test_reregistration_recovers_an_injected_offset():
 
 
 @pytest.fixture(scope="module")
-def runs(tmp_path_factory):
-    """table1 and then `pbbench run drift` (the CLI) at smoke scale in the session's shared root
-    (test_runner.py's and test_score.py's: table1's models train once)."""
+def table1_root(tmp_path_factory):
+    """table1 at smoke scale in the session's shared root (test_runner.py's and test_score.py's: its
+    models train once), its rows by (group, metric)."""
     root = tmp_path_factory.getbasetemp() / "bench"
     (t1,) = runner.run("table1", scale="smoke", progress=False, root=root)
+    return root, _read(t1.with_suffix(".csv"))
+
+
+def _read(path):
+    return {(row["group"], row["metric"]): row for row in csv.DictReader(open(path))}
+
+
+def test_zero_drift_is_table1_and_local_ignores_drift(table1_root):
+    """At zero drift PileBelief's J1 is table1's bit for bit; Local reads no transform, so its J1 at
+    the largest drift is its undrifted one exactly, while PileBelief's drifted inputs differ."""
+    root, t1 = table1_root
+    ctx = RunContext(scale="smoke", root=root, progress=False)
+    val = ctx.transitions("tiles", "val", window="recent")
+    models = ctx.trained("tiles", "train", 0, window="recent", models=("local", "pilebelief"))
+    j0 = onestep.evaluate(models["pilebelief"], val, intervene=dr.intervention(val, dr.Drift()))["J"]
+    assert repr(j0) == t1[("PileBelief", "J1")]["values"]
+    top = dr.Drift(*dr.LEVELS[-1])
+    fn = dr.intervention(val, top)
+    assert repr(onestep.evaluate(models["local"], val, intervene=fn)["J"]) == t1[("Local", "J1")]["values"]
+    b = to_torch(val.batch(np.arange(4)), "cpu")
+    d = fn(dict(b))
+    assert not torch.equal(d["transform"], b["transform"]) and not torch.equal(d["hist_transform"], b["hist_transform"])
+    for key in ("height_m", "action", "hist_height_m", "hist_deformation_m", "target_delta_m"):
+        assert torch.equal(d[key], b[key])
+    cur, hist = dr.view_offsets(val, dr.Drift(*dr.LEVELS[-1], mode="history"))
+    assert np.all(cur == 0) and np.abs(hist).max() > 0
+    cur, hist = dr.view_offsets(val, dr.Drift(*dr.LEVELS[-1], mode="current"))
+    assert np.abs(cur).max() > 0 and np.all(hist == 0)
+
+
+@pytest.mark.slow
+def test_drift_smoke_end_to_end(table1_root):
+    """`pbbench run drift` (the CLI) writes md+csv with provenance under the run root; zero drift
+    reproduces table1's J1 and regret exactly; Local is the same at every level; re-registration at
+    zero drift equals PileBelief; it lowers the misregistration at the largest level."""
+    root, t1 = table1_root
     r = subprocess.run([sys.executable, "-m", "pbbench.cli", "run", "drift", "--scale", "smoke", "--no-progress"],
                        capture_output=True, text=True, env=os.environ | {"PBBENCH_RUNS": str(root)})
     assert r.returncode == 0, r.stderr
-    read = lambda p: {(row["group"], row["metric"]): row for row in csv.DictReader(open(p))}  # noqa: E731
-    return read(t1.with_suffix(".csv")), read(root / "smoke" / "drift.csv"), root / "smoke" / "drift.md"
-
-
-def test_drift_smoke_end_to_end(runs):
-    """`pbbench run drift` writes md+csv with provenance under the run root; zero drift reproduces
-    table1's J1 and regret exactly; Local (which reads no transform) is the same at every level;
-    re-registration at zero drift equals PileBelief."""
-    t1, got, md = runs
+    md = root / "smoke" / "drift.md"
+    got = _read(md.with_suffix(".csv"))
     assert "drift" in tables.NAMES and "drift" in tables.DESCRIPTIONS
     assert '"commit"' in md.read_text() and '"datasets"' in md.read_text()
     zero = dr.level_label(0, 0)
@@ -111,7 +143,6 @@ def test_drift_smoke_end_to_end(runs):
             assert got[(group, metric)]["values"] == got[(f"Local, drift {zero}", metric)]["values"]
     for metric in ("J1", "regret"):
         assert got[(f"{drift_table.REREG_LABEL}, drift {zero}", metric)]["values"] == t1[("PileBelief", metric)]["values"]
-    top = dr.level_label(*dr.LEVELS[-1])
-    assert float(got[(f"Registration, drift {top}", "event_error_m")]["ours"]) > 0.3
-    assert (float(got[(f"Registration, drift {top}", "event_error_m_rereg")]["ours"])
-            < float(got[(f"Registration, drift {top}", "event_error_m")]["ours"]))
+    top = f"Registration, drift {dr.level_label(*dr.LEVELS[-1])}"
+    assert float(got[(top, "event_error_m")]["ours"]) > 0.3
+    assert float(got[(top, "event_error_m_rereg")]["ours"]) < float(got[(top, "event_error_m")]["ours"])
