@@ -39,9 +39,7 @@ import numpy as np
 import torch
 
 from pbbench.data import to_torch
-from pbbench.models.decision_head import DecisionConfig, DecisionHead, features_from_batch
-from pbbench.train import calibrate, train_decision_head
-from pbdata.dataset import TransitionView
+from pbbench.models.decision_head import DecisionHead, features_from_batch
 from pbdata.generators.minislope import physics, sensing, world
 from pbdata.generators.minislope.config import MiniSlopeConfig
 from pbdata.generators.minislope.panels import candidate_actions
@@ -195,19 +193,6 @@ class ModelPolicy:
 
     def __call__(self, step: Step) -> int:
         return int(np.argmax(self.scores(step)))
-
-
-def fit_head(model, train: TransitionView, calibration: TransitionView, seed: int, device: str = "cpu",
-             epochs: int | None = None) -> DecisionHead:
-    """The decision head of ``model`` trained and calibrated as the decision protocol does."""
-    def feats(view):
-        b = to_torch(view.batch(np.arange(len(view))), device)
-        with torch.no_grad():
-            return features_from_batch(model, b, b["candidate_action"].float()), b["candidate_outcome"].float()
-
-    cfg = DecisionConfig(seed=seed, **({} if epochs is None else {"epochs": epochs}))
-    head, _ = train_decision_head(*feats(train), cfg)
-    return calibrate(head, *feats(calibration))
 
 
 def run_episode(policy: Policy, cfg: MiniSlopeConfig, data_seed: int, episode: int, steps: int,

@@ -38,6 +38,14 @@ def _features(model, view: TransitionView, device: str, intervene=None):
     return feats, b["candidate_outcome"].float()
 
 
+def fit_head(model, train: TransitionView, calibration: TransitionView, seed: int, device: str = "cpu",
+             epochs: int | None = None) -> DecisionHead:
+    """``model``'s decision head trained on ``train`` and calibrated on ``calibration`` (App. E)."""
+    cfg = DecisionConfig(seed=seed, **({} if epochs is None else {"epochs": epochs}))
+    head, _ = train_decision_head(*_features(model, train, device), cfg)
+    return calibrate(head, *_features(model, calibration, device))
+
+
 def regret(model, train: TransitionView, calibration: TransitionView, val: TransitionView, seed: int,
            device: str = "cpu", epochs: int | None = None, intervene=None) -> dict[str, float]:
     """Train, calibrate and evaluate one decision head for ``model``; ``intervene`` corrupts the
@@ -50,11 +58,7 @@ def regret_variants(model, train: TransitionView, calibration: TransitionView, v
                     variants: dict | None = None) -> dict[str, dict[str, float]]:
     """One head trained and calibrated once, evaluated on the validation states under each of
     ``variants`` ({name: intervention or None}); {name: regret, top1, pairwise}."""
-    cfg = DecisionConfig(seed=seed, **({} if epochs is None else {"epochs": epochs}))
-    f_tr, o_tr = _features(model, train, device)
-    head, _ = train_decision_head(f_tr, o_tr, cfg)
-    f_cal, o_cal = _features(model, calibration, device)
-    head = calibrate(head, f_cal, o_cal)
+    head = fit_head(model, train, calibration, seed, device, epochs)
     out = {}
     for name, fn in (variants or {"": None}).items():
         f_val, o_val = _features(model, val, device, fn)

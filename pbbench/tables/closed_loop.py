@@ -8,6 +8,7 @@ from __future__ import annotations
 from pbbench import leaderboard as lb
 from pbbench.context import RunContext
 from pbbench.protocols import closed_loop as cl
+from pbbench.protocols.decision import fit_head
 from pbbench.tables.minislope import MODEL_LABELS, MODELS
 from pbdata.generators.minislope.config import MiniSlopeConfig
 from pbdata.scale import Scale
@@ -44,7 +45,7 @@ def closed_loop(ctx: RunContext) -> tuple[list[lb.Row], dict]:
         def compute(models=models, seed=seed):
             policies = {ORACLE: cl.oracle}
             for name in MODELS:
-                head = cl.fit_head(models[name], dec["train"], dec["calibration"], seed, ctx.device,
+                head = fit_head(models[name], dec["train"], dec["calibration"], seed, ctx.device,
                                    ctx.decision_epochs)
                 policies[MODEL_LABELS[name]] = cl.ModelPolicy(models[name], head, ctx.device)
             policies[RANDOM] = cl.RandomPolicy(seed)
