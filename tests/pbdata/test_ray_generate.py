@@ -248,12 +248,13 @@ def test_perf_generate_times_three_runs_of_one_plan_with_one_hash():
 
 
 def test_a_time_budget_reaches_the_units_and_resume_finishes(tmp_path, fork_hashes, cluster):
-    """A plan whose units take the deadline stops at a unit inside a 1.5 s budget; --resume completes it
-    with the uninterrupted hash."""
-    inner = make_plan(str(tmp_path), sleep_s=0.3)
+    """A plan whose units take the deadline stops at a unit inside a 3 s budget; --resume completes it
+    with the uninterrupted hash. Units of 1 s on 2 slots need >= 4 s for all 8 (never inside the
+    budget) and the first units start well inside it, whatever the machine's load."""
+    inner = make_plan(str(tmp_path), sleep_s=1.0)
 
     def make_unit(u: int, deadline: float | None = None):
-        if deadline is not None and time.monotonic() + 0.3 > deadline:
+        if deadline is not None and time.monotonic() + 1.0 > deadline:
             raise generate.BudgetStop(f"unit {u} would end after the deadline")
         return inner.make_unit(u)
 
@@ -261,7 +262,7 @@ def test_a_time_budget_reaches_the_units_and_resume_finishes(tmp_path, fork_hash
                     hidden_fields=HIDDEN, batch_units=2, unit_deadline=True)
     out = tmp_path / "s.zarr"
     partial = distributed.run(budgeted, out, distributed.RayOptions(units_per_task=1), progress=False,
-                              time_budget_s=1.5)
+                              time_budget_s=3.0)
     assert 0 < partial.units_done < 8 and not partial.complete
     store = distributed.run(make_plan(str(tmp_path)), out, mode="resume", progress=False)
     assert store.complete and store.content_hash == fork_hashes["test"]
