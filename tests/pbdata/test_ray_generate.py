@@ -248,13 +248,13 @@ def test_perf_generate_times_three_runs_of_one_plan_with_one_hash():
 
 
 def test_a_time_budget_reaches_the_units_and_resume_finishes(tmp_path, fork_hashes, cluster):
-    """A plan whose units take the deadline stops at a unit inside a 3 s budget; --resume completes it
-    with the uninterrupted hash. Units of 1 s on 2 slots need >= 4 s for all 8 (never inside the
-    budget) and the first units start well inside it, whatever the machine's load."""
-    inner = make_plan(str(tmp_path), sleep_s=1.0)
+    """Ray tasks are handed the run's deadline; a unit that stops at it (BudgetStop) ends the run with the
+    units before it committed; --resume completes it with the uninterrupted hash. Units from 3 on stop
+    whenever a deadline is set, so the outcome does not depend on the machine's speed."""
+    inner = make_plan(str(tmp_path))
 
     def make_unit(u: int, deadline: float | None = None):
-        if deadline is not None and time.monotonic() + 1.0 > deadline:
+        if deadline is not None and u >= 3:
             raise generate.BudgetStop(f"unit {u} would end after the deadline")
         return inner.make_unit(u)
 
@@ -262,8 +262,8 @@ def test_a_time_budget_reaches_the_units_and_resume_finishes(tmp_path, fork_hash
                     hidden_fields=HIDDEN, batch_units=2, unit_deadline=True)
     out = tmp_path / "s.zarr"
     partial = distributed.run(budgeted, out, distributed.RayOptions(units_per_task=1), progress=False,
-                              time_budget_s=3.0)
-    assert 0 < partial.units_done < 8 and not partial.complete
+                              time_budget_s=600.0)
+    assert partial.units_done == 3 and not partial.complete  # tasks in flight finish: units 0-2 commit
     store = distributed.run(make_plan(str(tmp_path)), out, mode="resume", progress=False)
     assert store.complete and store.content_hash == fork_hashes["test"]
 

@@ -13,22 +13,45 @@ from conftest import HIDDEN, make_episode
 from pbdata import generate
 
 
-def _sleepy_plan(unit_s: float, units: int = 6) -> generate.Plan:
+class _Clock:
+    """A monotonic clock that moves only when a unit "works" (``sleep``): the budget decisions are
+    exact, whatever the machine's load (real commits and forks cost no simulated time)."""
+
+    def __init__(self):
+        self.t = 1000.0
+
+    def monotonic(self) -> float:
+        return self.t
+
+    def sleep(self, s: float) -> None:
+        self.t += s
+
+
+@pytest.fixture
+def clock(monkeypatch):
+    c = _Clock()
+    monkeypatch.setattr(generate, "time", c)
+    return c
+
+
+def _sleepy_plan(unit_s: float, units: int = 6, clock: _Clock | None = None) -> generate.Plan:
     def make_unit(u: int):
-        time.sleep(unit_s)
+        if clock is not None:
+            clock.sleep(unit_s)
         return [make_episode(np.random.default_rng(u), u, 2)]
 
     return generate.Plan(generator="test/sleepy", config={"n": units}, unit_count=units, make_unit=make_unit,
                          hidden_fields=HIDDEN, batch_units=1)
 
 
-def test_time_budget_stops_before_the_deadline_and_resume_completes(tmp_path):
-    """Commit units while the slowest so far still fits; stop in time; --resume gives the one-go store."""
+def test_time_budget_stops_before_the_deadline_and_resume_completes(tmp_path, clock):
+    """Commit units while the slowest so far still fits; stop in time; --resume gives the one-go store.
+    Units of 0.25 s in a 1.1 s budget: four fit (1.0 s), a fifth would end at 1.25 s."""
     out = tmp_path / "s.zarr"
-    t0 = time.monotonic()
-    store = generate.run(_sleepy_plan(0.3), out, progress=False, workers=1, time_budget_s=1.5)
-    assert time.monotonic() - t0 < 1.5
-    assert 1 <= store.units_done < 6 and store.complete is False
+    t0 = clock.monotonic()
+    store = generate.run(_sleepy_plan(0.25, clock=clock), out, progress=False, workers=1, time_budget_s=1.1)
+    assert clock.monotonic() - t0 <= 1.1
+    assert store.units_done == 4 and store.complete is False
     done = generate.run(_sleepy_plan(0.0), out, mode="resume", progress=False, workers=1)
     whole = generate.run(_sleepy_plan(0.0), tmp_path / "whole.zarr", progress=False, workers=1)
     assert done.complete and done.content_hash == whole.content_hash
@@ -36,7 +59,7 @@ def test_time_budget_stops_before_the_deadline_and_resume_completes(tmp_path):
         generate.run(_sleepy_plan(0.0), tmp_path / "x.zarr", progress=False, time_budget_s=0)
 
 
-def _stepping_plan(log: list, step_s: float) -> generate.Plan:
+def _stepping_plan(log: list, step_s: float, clock: _Clock) -> generate.Plan:
     """Units of three steps that checkpoint into a folder ``unit-UUUU/`` and stop at the deadline."""
 
     def make_unit(u: int, unit_dir=None, deadline=None):
@@ -46,9 +69,9 @@ def _stepping_plan(log: list, step_s: float) -> generate.Plan:
             mark = folder / f"step-{k}"
             if mark.exists():
                 continue
-            if deadline is not None and time.monotonic() + step_s > deadline:
+            if deadline is not None and clock.monotonic() + step_s > deadline:
                 raise generate.BudgetStop(f"unit {u} before step {k}")
-            time.sleep(step_s)
+            clock.sleep(step_s)
             log.append((u, k))
             mark.write_text("done")
         return [make_episode(np.random.default_rng(u), u, 2)]
@@ -57,17 +80,18 @@ def _stepping_plan(log: list, step_s: float) -> generate.Plan:
                          hidden_fields=HIDDEN, batch_units=1, unit_checkpoints=True, unit_deadline=True)
 
 
-def test_a_unit_stops_at_its_own_checkpoint_and_resume_continues_it(tmp_path):
+def test_a_unit_stops_at_its_own_checkpoint_and_resume_continues_it(tmp_path, clock):
     """A unit handed the deadline stops between its steps; resume runs only the steps left; a
     committed unit's checkpoint folder is deleted."""
     out = tmp_path / "s.zarr"
     log: list = []
-    store = generate.run(_stepping_plan(log, 0.2), out, progress=False, workers=1, time_budget_s=1.0)
-    assert store.units_done == 1 and log[:3] == [(0, 0), (0, 1), (0, 2)] and len(log) < 9
+    store = generate.run(_stepping_plan(log, 0.2, clock), out, progress=False, workers=1, time_budget_s=0.9)
+    # Steps of 0.2 s in 0.9 s: unit 0 (0.6 s) commits, unit 1 runs one step and stops before its second.
+    assert store.units_done == 1 and log == [(0, 0), (0, 1), (0, 2), (1, 0)]
     folders = sorted(p.name for p in generate.unit_dir_of(out).iterdir())
     assert folders == ["unit-0001"]  # unit 0 committed: its folder is spent
     seen = len(log)
-    store = generate.run(_stepping_plan(log, 0.0), out, mode="resume", progress=False, workers=1)
+    store = generate.run(_stepping_plan(log, 0.0, clock), out, mode="resume", progress=False, workers=1)
     assert store.complete and sorted(log[seen:] + log[:seen]) == [(u, k) for u in range(3) for k in range(3)]
     assert not generate.unit_dir_of(out).exists()
 
