@@ -6,7 +6,8 @@
 - ``stages``: the world models' three stages, ``train_models`` and ``load_or_train``;
 - ``checkpoint``: checkpoint files and the cache key;
 - ``ddp``: the stages in several processes with DistributedDataParallel (``torchrun``): each rank
-  takes its part of every batch; weights equal the one-process run's up to summation order;
+  reads its own shard of the records and trains on its members of every global batch; weights
+  equal the one-process run's up to summation order;
 - ``ablation``, ``mpm``, ``decision_head``: the information-ablation arms, one MPM fold,
   the candidate-scoring head;
 - ``speed``: training throughput (``pbbench perf train``).

@@ -77,8 +77,8 @@ class TrainConfig(Config):
     epoch_scale: float = 1.0
     """Multiplies every stage's epochs (at least one each) for smoke runs, e.g. 0.05."""
     ddp_world_size: int = 1
-    """Processes of a DistributedDataParallel run (``torchrun``, pbbench.train.ddp) that split every
-    batch between them; 1: one process. The weights equal a one-process run's up to float
+    """Processes of a DistributedDataParallel run (``torchrun``, pbbench.train.ddp), each holding its
+    own shard of the training records and its members of every batch; 1: one process. The weights equal a one-process run's up to float
     summation order, not bit for bit, so a value above 1 enters the cache keys."""
     cache: bool = True
     """Reuse frozen-prior outputs and parameter-free reads across epochs (same results, faster)."""

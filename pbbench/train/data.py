@@ -30,20 +30,72 @@ def outcome_normalisation(store: Store, records: np.ndarray) -> tuple[torch.Tens
 
 
 class TensorData:
-    """A TransitionView held as tensors: every batch key as an (N, ...) tensor on a device."""
+    """A TransitionView held as tensors: every batch key as an (n, ...) tensor on a device.
 
-    def __init__(self, tensors: Mapping[str, torch.Tensor], source: TransitionView | None = None):
+    Under DDP a rank holds only its shard: ``rows`` (n,) are the positions of the held rows among
+    the ``n_total`` rows of the whole training set, which every rank batches alike (``groups``:
+    (n_total,) matched group of every row, from the store's index, not its records);
+    ``batch_rows`` maps a global batch to the held rows in it. Without a shard, rows = 0..n-1.
+    """
+
+    def __init__(self, tensors: Mapping[str, torch.Tensor], source: TransitionView | None = None,
+                 rows: np.ndarray | None = None, groups: np.ndarray | None = None,
+                 stats: tuple[torch.Tensor, torch.Tensor] | None = None):
         self.tensors = dict(tensors)
         self.n = int(next(iter(self.tensors.values())).shape[0])
         self.source = source  # the view the tensors came from: its store holds their statistics
+        self.rows_held = None if rows is None else np.asarray(rows, dtype=np.int64)
+        self._groups = None if groups is None else np.asarray(groups)
+        self._stats = stats  # outcome statistics of the whole training set, for a shard without a source
+        self._local = None
+        if self.rows_held is not None:
+            self._local = np.full(len(self.groups), -1, dtype=np.int64)  # (n_total,) held row of each, -1 none
+            self._local[self.rows_held] = np.arange(len(self.rows_held))
 
     @classmethod
-    def from_view(cls, view: TransitionView, device: str | torch.device = "cpu", chunk: int = 256) -> TensorData:
-        parts = [to_torch(view.batch(np.arange(i, min(i + chunk, len(view)))), device) for i in range(0, len(view), chunk)]
-        return cls({k: torch.cat([p[k] for p in parts]) for k in parts[0]}, source=view)
+    def from_view(cls, view: TransitionView, device: str | torch.device = "cpu", chunk: int = 256,
+                  rows: np.ndarray | None = None) -> TensorData:
+        """The view's rows as tensors; ``rows``: only these positions of the view (a DDP rank's shard,
+        increasing), the only records read from the store besides its index."""
+        if rows is None:
+            parts = [to_torch(view.batch(np.arange(i, min(i + chunk, len(view)))), device) for i in range(0, len(view), chunk)]
+            return cls({k: torch.cat([p[k] for p in parts]) for k in parts[0]}, source=view)
+        rows = np.asarray(rows, dtype=np.int64)
+        parts = [to_torch(view.batch(rows[i : i + chunk]), device) for i in range(0, len(rows), chunk)]
+        groups = view.index["matched_group"].to_numpy()[view.records]
+        return cls({k: torch.cat([p[k] for p in parts]) for k in parts[0]}, source=view, rows=rows, groups=groups)
 
     def __len__(self) -> int:
         return self.n
+
+    @property
+    def groups(self) -> np.ndarray:
+        """(n_total,) matched group of every row of the training set (-1: none)."""
+        if self._groups is None:
+            self._groups = self.tensors["matched_group"].cpu().numpy()
+        return self._groups
+
+    @property
+    def n_total(self) -> int:
+        """Rows of the whole training set (``len(self)`` unless this is one rank's shard)."""
+        return self.n if self.rows_held is None else len(self.groups)
+
+    def batch_rows(self, batch: np.ndarray) -> np.ndarray:
+        """The held rows (n,) of global batch ``batch`` (positions among n_total), in its order;
+        ``batch`` itself without a shard."""
+        if self._local is None:
+            return batch
+        local = self._local[np.asarray(batch)]
+        return local[local >= 0]
+
+    def shard(self, rows: np.ndarray) -> TensorData:
+        """The held part ``rows`` (increasing positions) of this whole training set: a DDP rank's
+        shard of data already in memory (the outcome statistics stay the whole set's)."""
+        if self.rows_held is not None:
+            raise ValueError("TensorData.shard: this is already a shard")
+        idx = torch.as_tensor(np.asarray(rows, dtype=np.int64), device=self.tensors["height_m"].device)
+        return TensorData({k: v[idx] for k, v in self.tensors.items()}, source=self.source, rows=rows,
+                          groups=self.groups, stats=None if self.source is not None else self.outcome_stats())
 
     def rows(self, idx: np.ndarray | torch.Tensor) -> dict[str, torch.Tensor]:
         idx = torch.as_tensor(idx, device=self.tensors["height_m"].device)
@@ -51,9 +103,12 @@ class TensorData:
 
     def outcome_stats(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Mean and std (4,) of measured target outcomes (training-split normalisation): the store's
-        saved statistics of these targets when the tensors came from a view, else from the tensors."""
+        saved statistics of these targets when the tensors came from a view, else from the tensors
+        (of the whole training set, for a shard)."""
         if self.source is not None:
             return outcome_normalisation(self.source.store, self.source.records)
+        if self._stats is not None:
+            return self._stats
         y, m = self.tensors["target_outcome"].double(), self.tensors["target_outcome_measured"].double()
         n = m.sum(0).clamp_min(1)
         mean = (y * m).sum(0) / n

@@ -13,7 +13,8 @@ outputs, and PileBelief's parameter-free evidence reads of measured histories, a
 once per record and reused every epoch (``FrozenCache``). ``train_models`` runs the stages for
 a config; ``load_or_train`` reuses their checkpoints when the same data and config made them.
 With ``TrainConfig.ddp_world_size`` > 1 each stage runs in that many processes (``ddp.Shard``):
-every rank draws the same batches and trains on its part of each.
+each rank holds its own shard of the records (``ddp.owners``), draws the same global batches as
+every other rank and trains on the members of each that it holds.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from pbbench.models import (
 from pbbench.train.checkpoint import key_of, load_checkpoint, save_checkpoint
 from pbbench.train.config import TrainConfig, configure_torch, derive_seed, seeded_model
 from pbbench.train.data import TensorData, group_batches, record_batches
-from pbbench.train.ddp import Shard, agree, is_writer
+from pbbench.train.ddp import Shard, agree, check_world_size, is_writer, owners, rank, rank0_first
 from pbbench.train.losses import loss_terms
 from pbdata.dataset import TransitionView
 from pbdata.store import Store
@@ -232,22 +233,43 @@ def _log(cfg: TrainConfig, name: str, stage: str, epoch: int, n: int, terms: dic
               f"{time.perf_counter() - t0:.0f} s", flush=True)
 
 
+def shard_data(data: TransitionView | TensorData, cfg: TrainConfig) -> TensorData:
+    """The training data this process trains on: all of it in one process; under DDP
+    (``cfg.ddp_world_size`` > 1) this rank's shard (``ddp.owners``), read alone from a view's store,
+    or taken from data already in memory. A shard passes through unchanged."""
+    if isinstance(data, TensorData) and (cfg.ddp_world_size == 1 or data.rows_held is not None):
+        return data
+    if cfg.ddp_world_size == 1:
+        return TensorData.from_view(data, cfg.device)
+    check_world_size(cfg)
+    if isinstance(data, TensorData):
+        episode, groups = data.tensors["episode_id"].cpu().numpy(), data.groups
+    else:
+        episode = data.index["episode_id"].to_numpy()[data.records]
+        groups = data.index["matched_group"].to_numpy()[data.records]
+    held = np.flatnonzero(owners(episode, groups, cfg.ddp_world_size) == rank())
+    return data.shard(held) if isinstance(data, TensorData) else TensorData.from_view(data, cfg.device, rows=held)
+
+
 def train_local(data: TensorData, cfg: TrainConfig) -> tuple[LocalModel, list[dict[str, float]]]:
     """Stage one: a fresh local prior trained on ``data``; returns the Local model and epoch losses."""
+    data = shard_data(data, cfg)
     model = seeded_model("local", cfg)
     if cfg.outcome_norm == "train":
-        model.prior.set_outcome_normalisation(*data.outcome_stats())
+        # the store's saved statistics of the whole training set; under DDP rank 0 computes and
+        # saves them first when absent (one streaming pass), the other ranks then read them
+        stats = rank0_first(data.outcome_stats) if cfg.ddp_world_size > 1 else data.outcome_stats()
+        model.prior.set_outcome_normalisation(*stats)
     elif cfg.outcome_norm == "fixed":
         model.prior.set_outcome_normalisation(torch.zeros(4), torch.tensor(cfg.outcome_scales))
     model.train()
     opt = adamw(model.prior.parameters(), cfg.local_lr, cfg)
     rng = np.random.default_rng(derive_seed(cfg.seed, "local", "batches"))
-    shard = Shard.of(cfg, model, data.tensors["matched_group"].cpu().numpy())
-    part = shard.part if shard else (lambda b: b)  # DDP: this rank's rows of each global batch
+    shard = Shard.of(cfg, model)
     history, n, t0 = [], cfg.epochs("local"), time.perf_counter()
-    for epoch in range(n):
-        rows = [local_step(model, data.rows(part(b)), opt, cfg, shard)
-                for b in record_batches(len(data), cfg.batch_size, rng)]
+    for epoch in range(n):  # DDP: global batches over every rank's rows, of which this rank holds some
+        rows = [local_step(model, data.rows(data.batch_rows(b)), opt, cfg, shard)
+                for b in record_batches(data.n_total, cfg.batch_size, rng)]
         history.append(_mean(rows))
         _log(cfg, "local", "local", epoch, n, history[-1], t0)
     model.eval()
@@ -257,14 +279,14 @@ def train_local(data: TensorData, cfg: TrainConfig) -> tuple[LocalModel, list[di
 def train_history(name: str, prior: LocalPrior, data: TensorData,
                   cfg: TrainConfig) -> tuple[WorldModel, list[dict[str, float]]]:
     """Stages two and three for history model ``name`` around a copy of the frozen ``prior``."""
+    data = shard_data(data, cfg)
     model = seeded_model(name, cfg, prior)
     model.freeze_prior()
     model.train()
     params = model.residual_parameters()
-    groups = data.tensors["matched_group"].cpu().numpy()
-    cache = FrozenCache(model, data) if cfg.cache else None
-    shard = Shard.of(cfg, model, groups)
-    part = shard.part if shard else (lambda b: b)  # DDP: this rank's rows of each global batch
+    groups = data.groups  # of every training row: DDP ranks draw the same global batches
+    cache = FrozenCache(model, data) if cfg.cache else None  # of the rows this process holds
+    shard = Shard.of(cfg, model)
     history, t0 = [], time.perf_counter()
 
     opt = adamw(params, cfg.residual_lr, cfg)
@@ -275,7 +297,7 @@ def train_history(name: str, prior: LocalPrior, data: TensorData,
         for i, b in enumerate(group_batches(groups, cfg.groups_per_update, rng, cfg.batch_size)):
             mode = ("dense", "sparse")[i % 2]  # alternating reads of the same evidence (App. A.3)
             model.set_read_mode(mode)
-            idx = torch.as_tensor(part(b), device=cfg.device)
+            idx = torch.as_tensor(data.batch_rows(b), device=cfg.device)
             local = cache.local_rows(idx) if cache else None
             reads = cache.read_rows(idx, mode) if cache else None
             rows.append(residual_step(model, data.rows(idx), opt, cfg, local, reads, shard))
@@ -289,7 +311,7 @@ def train_history(name: str, prior: LocalPrior, data: TensorData,
     for epoch in range(n):
         rows = []
         for b in group_batches(groups, cfg.groups_per_update, rng, cfg.batch_size):
-            idx = torch.as_tensor(part(b), device=cfg.device)
+            idx = torch.as_tensor(data.batch_rows(b), device=cfg.device)
             local = cache.local_rows(idx) if cache else None
             last = cache.local_rows(idx, last=True) if cache else None
             rows.append(rollout_step(model, data.rows(idx), opt, cfg, local, last, shard))
@@ -302,9 +324,11 @@ def train_history(name: str, prior: LocalPrior, data: TensorData,
 def train_models(cfg: TrainConfig, train: TransitionView | TensorData,
                  out_dir: str | Path | None = None) -> dict[str, WorldModel]:
     """Train ``cfg.models`` on ``train`` (the local prior first); save checkpoints under
-    ``out_dir/<model>/seed<seed>/model.pt`` when given. Returns the trained models."""
+    ``out_dir/<model>/seed<seed>/model.pt`` when given. Returns the trained models.
+
+    Under DDP pass the view: each rank then reads only its shard of the records from the store."""
     configure_torch(cfg)
-    data = train if isinstance(train, TensorData) else TensorData.from_view(train, cfg.device)
+    data = shard_data(train, cfg)  # DDP: this rank's shard of the records, the only ones it reads
     local, hist = train_local(data, cfg)
     models: dict[str, WorldModel] = {"local": local}
     logs = {"local": hist}
@@ -314,7 +338,7 @@ def train_models(cfg: TrainConfig, train: TransitionView | TensorData,
     if out_dir is not None:
         for name in cfg.models:
             save_checkpoint(Path(out_dir) / name / f"seed{cfg.seed}" / "model.pt", models[name], cfg,
-                            {"losses": logs[name], "train_records": len(data)})
+                            {"losses": logs[name], "train_records": data.n_total})
     return {n: models[n] for n in cfg.models}
 
 
@@ -332,5 +356,4 @@ def load_or_train(store: Store, records: np.ndarray, cfg: TrainConfig, ckpt_root
     paths = {m: base / m / f"seed{cfg.seed}" / "model.pt" for m in cfg.models}
     if agree(all(p.exists() for p in paths.values())):
         return {m: load_checkpoint(p, cfg.device)[0] for m, p in paths.items()}
-    view = TransitionView(store, records, window=window, k=k)
-    return train_models(cfg, TensorData.from_view(view, cfg.device), out_dir=base)
+    return train_models(cfg, TransitionView(store, records, window=window, k=k), out_dir=base)
