@@ -103,6 +103,11 @@ def _last_event(batch: Mapping[str, torch.Tensor]) -> Event:
 
 def _optimise(loss: torch.Tensor, params: Sequence[torch.nn.Parameter], opt: torch.optim.Optimizer,
               cfg: TrainConfig) -> None:
+    if loss.grad_fn is None:
+        # No row reaches a trained parameter (a history model's batch of first scoops only: empty
+        # history is the frozen prior exactly), so there is no gradient; stepping would still decay
+        # the weights and age Adam's moments, so the update is skipped.
+        return
     opt.zero_grad(set_to_none=True)
     loss.backward()
     torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)

@@ -49,6 +49,22 @@ def trained_local(data):
 
 
 @pytest.mark.parametrize("name", HISTORY)
+def test_a_batch_without_history_is_no_update(name, data, trained_local):
+    """Rows that are all first scoops give a history model no gradient: the step changes no weight and
+    no optimiser state (no decay, no moments) and reports the loss."""
+    local, _ = trained_local
+    model = build_model(name, local.prior)
+    model.freeze_prior()
+    opt = torch.optim.AdamW(model.residual_parameters(), lr=1e-2, weight_decay=0.1)
+    first = np.flatnonzero(~data.rows(np.arange(len(data)))["hist_mask"].any(1).numpy())
+    assert len(first) > 0
+    before = [p.clone() for p in model.residual_parameters()]
+    terms = residual_step(model, data.rows(first), opt, TrainConfig())
+    assert np.isfinite(terms["total"]) and not opt.state
+    assert all(torch.equal(a, b) for a, b in zip(before, model.residual_parameters()))
+
+
+@pytest.mark.parametrize("name", HISTORY)
 def test_stage_two_no_gradient_reaches_prior(name, data, trained_local):
     """With the prior frozen, an update leaves its parameters untouched and gradient-free."""
     local, _ = trained_local
