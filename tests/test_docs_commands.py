@@ -16,7 +16,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 SKIP = "(not run in tests:"
 SETUP = ("python3 -m venv", ". .venv/bin/activate", "pip install")
-TEST_COMMAND = "python -m pytest"
+TEST_COMMAND = "python -m pytest -n 2 --dist loadfile"
 FENCE = re.compile(r"^```(\w*)\n(.*?)^```", re.S | re.M)
 
 

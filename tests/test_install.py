@@ -15,7 +15,6 @@ from pathlib import Path
 
 import pytest
 
-from pbbench.context import RunContext
 from pbbench.errors import RunError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -171,38 +170,14 @@ def test_installed_package_writes_under_the_working_folder_and_reads_its_leaderb
     assert Path(got["committed"]).is_relative_to(site)
     assert got["commit"] == INSTALLED
     assert list((installed["cache"] / "pilebelief" / "numba").rglob("sensing._bilinear-*.nbi"))
+    home = tmp_path.parent / f"{tmp_path.name}-home"  # $PBBENCH_HOME moves both, whatever the working folder
+    r = _check([str(installed["python"]), "-c", PROBE], cwd=tmp_path, env=installed["env"] | {"PBBENCH_HOME": str(home)})
+    got = json.loads(r.stdout)
+    assert (got["runs"], got["leaderboards"]) == (str(home / "runs"), str(home / "leaderboards"))
     assert _snapshot(installed["venv"]) == before
     assert list(tmp_path.iterdir()) == []
 
 
-def test_installed_table1_smoke_from_an_empty_folder_writes_under_pbbench_home(installed, tmp_path,
-                                                                               tmp_path_factory):
-    """`pbbench run table1 --scale smoke` run from an empty folder with $PBBENCH_HOME set writes its
-    leaderboard, checkpoints and results there; the folder and the venv are unchanged.
-
-    $PBBENCH_HOME holds table1's smoke panels, made by this tree in the root test_runner.py shares (the
-    generator's content hashes are golden, test_portable_data.py): generating them from the wheel
-    compiles every numba kernel anew for the installed paths, ~60 s of CPU more (the slow
-    test_installed_table1_smoke_generates_its_panels_in_an_empty_folder does it)."""
-    root = tmp_path_factory.getbasetemp() / "bench"
-    ctx = RunContext(scale="smoke", root=root, progress=False)
-    home, cwd = tmp_path / "home", tmp_path / "cwd"
-    cwd.mkdir()
-    for panel in TABLE1_PANELS:
-        ctx.store(panel)
-        name = f"{panel}-seed0.zarr"
-        shutil.copytree(root / "data" / "smoke" / name, home / "runs" / "data" / "smoke" / name)
-    before = _snapshot(installed["venv"])
-    r = _pbbench(installed, ["run", "table1", "--scale", "smoke"], cwd, PBBENCH_HOME=str(home))
-    assert r.stdout.strip().splitlines()[-1] == str(home / "runs" / "smoke" / "table1.md")
-    assert (home / "runs" / "smoke" / "table1.csv").is_file()
-    assert len(list((home / "runs" / "smoke" / "results").glob("table1-*.json"))) == 4  # one per model
-    assert f'"commit": "{INSTALLED}"' in (home / "runs" / "smoke" / "table1.md").read_text()
-    assert list(cwd.iterdir()) == []
-    assert _snapshot(installed["venv"]) == before
-
-
-@pytest.mark.slow
 def test_installed_table1_smoke_generates_its_panels_in_an_empty_folder(installed, tmp_path):
     """The whole run from the wheel in an empty folder, no $PBBENCH_HOME: panels, checkpoints and the
     leaderboard under ./runs, nothing in the venv (numba's kernel caches go to the user's cache folder)."""
@@ -211,5 +186,7 @@ def test_installed_table1_smoke_generates_its_panels_in_an_empty_folder(installe
     assert r.stdout.strip().splitlines()[-1] == str(tmp_path / "runs" / "smoke" / "table1.md")
     assert {p.name for p in (tmp_path / "runs" / "data" / "smoke").iterdir()} == {
         f"{p}-seed0.zarr" for p in TABLE1_PANELS}
+    assert len(list((tmp_path / "runs" / "smoke" / "results").glob("table1-*.json"))) == 4  # one per model
+    assert f'"commit": "{INSTALLED}"' in (tmp_path / "runs" / "smoke" / "table1.md").read_text()
     assert [p.name for p in tmp_path.iterdir()] == ["runs"]
     assert _snapshot(installed["venv"]) == before
