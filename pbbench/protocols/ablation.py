@@ -6,6 +6,7 @@ Each arm is trained by ``pbbench.train.train_arm`` on the training targets' inpu
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from pbbench.models.ablation import ARMS, InfoAblationNet
@@ -15,14 +16,20 @@ from pbdata.dataset import TransitionView
 
 
 @torch.no_grad()
-def score(net: InfoAblationNet, data: dict[str, torch.Tensor], batch_size: int = 256) -> dict[str, float]:
-    """height_mm, V/F/q/R MAEs and J of ``net`` on ``data`` (``ablation_inputs`` output)."""
+def predict(net: InfoAblationNet, data: dict[str, torch.Tensor], batch_size: int = 256) -> tuple[np.ndarray, np.ndarray]:
+    """(dH (N, A, L) [m], outcomes (N, 4)) of ``net`` on ``data`` (``ablation_inputs`` output)."""
     deltas, outs = [], []
     for i in range(0, len(data["maps"]), batch_size):
         d, o = net(data["maps"][i:i + batch_size], data["vector"][i:i + batch_size])
         deltas.append(d)
         outs.append(net.denormalise(o))
-    delta, outcome = torch.cat(deltas).cpu().numpy(), torch.cat(outs).cpu().numpy()
+    return torch.cat(deltas).cpu().numpy(), torch.cat(outs).cpu().numpy()
+
+
+@torch.no_grad()
+def score(net: InfoAblationNet, data: dict[str, torch.Tensor], batch_size: int = 256) -> dict[str, float]:
+    """height_mm, V/F/q/R MAEs and J of ``net`` on ``data`` (``ablation_inputs`` output)."""
+    delta, outcome = predict(net, data, batch_size)
     e_h = metrics.height_mae_m(delta, data["target_delta_m"].cpu().numpy(), data["target_valid"].cpu().numpy())
     e_r = metrics.outcome_mae(outcome, data["target_outcome"].cpu().numpy(),
                               data["target_outcome_measured"].cpu().numpy())

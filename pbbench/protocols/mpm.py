@@ -108,12 +108,21 @@ def target_errors(model, store, records: np.ndarray, window: str, device: str = 
         if intervene is not None:
             batch = intervene(dict(batch))
         pred = model.predict_batch(batch)
-        d, o = pred.delta_m.cpu().numpy(), pred.outcome.cpu().numpy()
-        h = target_height_mae_m(d, b["target_delta_m"], b["target_valid"])
-        rows.append(pd.DataFrame({"record": b["record"], "height_mm": 1000 * h,
-                                  "V_l": 1000 * np.abs(o[:, 0] - b["target_outcome"][:, 0]),
-                                  "F_kn": np.abs(o[:, 1] - b["target_outcome"][:, 1])}))
-    out = pd.concat(rows, ignore_index=True)
-    index = store.index() if index is None else index
-    idx = index.loc[out["record"].to_numpy(), list(GROUP_COLUMNS) + ["collection"]].reset_index(drop=True)
-    return pd.concat([out, idx], axis=1)
+        rows.append(prediction_errors(b, pred.delta_m.cpu().numpy(), pred.outcome.cpu().numpy()))
+    return with_groups(pd.concat(rows, ignore_index=True), store.index() if index is None else index)
+
+
+def prediction_errors(labels: Mapping[str, np.ndarray], delta_m: np.ndarray, outcome: np.ndarray) -> pd.DataFrame:
+    """Per-target errors of predicted dH ``delta_m`` (T, A, L) and ``outcome`` (T, 4) against ``labels``
+    (``record``, ``target_delta_m``, ``target_valid``, ``target_outcome`` of a ``TransitionView`` batch):
+    record, height_mm (valid-cell MAE), V_l, F_kn. ``target_errors`` and ``pbbench score`` both use it."""
+    h = target_height_mae_m(delta_m, labels["target_delta_m"], labels["target_valid"])
+    return pd.DataFrame({"record": labels["record"], "height_mm": 1000 * h,
+                         "V_l": 1000 * np.abs(outcome[:, 0] - labels["target_outcome"][:, 0]),
+                         "F_kn": np.abs(outcome[:, 1] - labels["target_outcome"][:, 1])})
+
+
+def with_groups(errors: pd.DataFrame, index: pd.DataFrame) -> pd.DataFrame:
+    """``errors`` (a ``record`` column) with each target's GROUP_COLUMNS and ``collection`` from ``index``."""
+    idx = index.loc[errors["record"].to_numpy(), list(GROUP_COLUMNS) + ["collection"]].reset_index(drop=True)
+    return pd.concat([errors, idx], axis=1)

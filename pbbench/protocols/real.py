@@ -156,13 +156,20 @@ def target_errors(model, view: TransitionView, device: str = "cpu", intervene=No
         if intervene is not None:
             batch = intervene(dict(batch))
         pred = model.predict_batch(batch)
-        d, o = pred.delta_m.cpu().numpy(), pred.outcome.cpu().numpy()
-        h = target_height_mae_m(d, b["target_delta_m"], b["target_valid"])
-        # a target without a logged bucket volume has no volume error (NaN: left out of its segment's mean)
-        vol = np.where(b["target_outcome_measured"][:, 0], np.abs(o[:, 0] - b["target_outcome"][:, 0]), np.nan)
-        rows.append(pd.DataFrame({"record": b["record"], "episode_id": b["episode_id"], "height_m": h,
-                                  "volume_m3": vol}))
+        rows.append(prediction_errors(b, pred.delta_m.cpu().numpy(), pred.outcome.cpu().numpy()))
     return pd.concat(rows, ignore_index=True)
+
+
+def prediction_errors(labels: Mapping[str, np.ndarray], delta_m: np.ndarray, outcome: np.ndarray) -> pd.DataFrame:
+    """Per-target errors of predicted dH ``delta_m`` (T, A, L) and ``outcome`` (T, 4; only V is scored)
+    against ``labels`` (``record``, ``episode_id`` and the ``target_*`` of a ``RealView`` batch), as
+    ``target_errors`` returns them; ``pbbench score`` uses it too."""
+    h = target_height_mae_m(delta_m, labels["target_delta_m"], labels["target_valid"])
+    # a target without a logged bucket volume has no volume error (NaN: left out of its segment's mean)
+    vol = np.where(labels["target_outcome_measured"][:, 0], np.abs(outcome[:, 0] - labels["target_outcome"][:, 0]),
+                   np.nan)
+    return pd.DataFrame({"record": labels["record"], "episode_id": labels["episode_id"], "height_m": h,
+                         "volume_m3": vol})
 
 
 def scores(errors: pd.DataFrame) -> dict[str, float]:
