@@ -6,7 +6,11 @@ A table scores one or more *target sets*, each read through one protocol (``TARG
   (one-step J, per-output MAEs, within-group scores);
 - ``rollout``: five-step observation-free rollouts; step 1's crop, every step's action and
   transform, and the measured evidence scoops before step 1 (J_1:h);
-- ``decision``: seven candidate actions per decision state, one score each (regret, Top-1, pairwise).
+- ``decision``: seven candidate actions per decision state, one score each (regret, Top-1, pairwise);
+- ``mpm``: one prediction per held-out Newton/MPM target (scoop 5 on, recent three events), each by a
+  model trained without the target's material group (leave-one-group-out; table4, 7, 8, 9);
+- ``real``: one prediction per held-out scan target through the real-data interface (no actions,
+  history laid over the current crop; table5).
 
 ``export_targets`` writes, per set, ``<set>.npz`` with the model inputs and the keys, and a
 ``manifest.json`` (stores, hashes, windows, the training records the in-repo models learn from).
@@ -15,6 +19,12 @@ from the stores. Every row is keyed by (store content hash, record number); a pr
 holds, per set it answers, the same keys in the same order beside the predicted values
 (``PREDICTION_FIELDS``; docs/predictions.md). Shape letters: N targets, E rollout episodes,
 S = 5 steps, K history events, A x L = 33 x 25 crop cells, C = 7 candidates.
+
+Not expressible as predictions: fig-persistence (checks of the in-repo models' recursive state), the
+closed-loop and drift studies (an environment in the loop, no fixed targets), the ``X - Y`` rows of
+table5 and table7 (differences of two in-repo conditions) and, inside scorable tables, the control
+rows that edit one trained network's evidence (table2's interventions, table3's zero memory, table5's
+zero and shuffled history, MPM in-view history). ``table_sets`` names the scorable tables.
 """
 
 from __future__ import annotations
@@ -28,10 +38,15 @@ import numpy as np
 
 from pbbench.context import RunContext
 from pbbench.errors import DataError, MissingFileError, RunError
+from pbbench.protocols import mpm as mpm_protocol
+from pbbench.protocols import real as real_protocol
 from pbbench.protocols import rollout as rollout_protocol
 from pbbench.tables import minislope
+from pbbench.tables import real as real_tables
 from pbdata.dataset import TransitionView
 from pbdata.schema import CROP_SHAPE
+from pbdata.splits import Fold, material_folds
+from pbdata.store import Store
 
 TARGETS_FORMAT = "pilebelief-targets/1"
 PREDICTIONS_FORMAT = "pilebelief-predictions/1"
@@ -48,9 +63,9 @@ class TargetSet:
     name: str
     """File stem and prediction-key prefix, e.g. "onestep"."""
     protocol: str
-    """onestep | rollout | decision: what a prediction of this set holds."""
+    """onestep | rollout | decision | mpm | real: what a prediction of this set holds, how it is scored."""
     panel: str
-    """The MiniSlope panel store the targets are records of."""
+    """The store the targets are records of: a MiniSlope panel, ``mpm`` or ``scans`` (``store``)."""
     window: str = "recent"
     """History window of each target (``pbdata.splits``); rollout: the evidence before step 1."""
     k: int = 3
@@ -65,6 +80,24 @@ class TargetSet:
     def records(self, ctx: RunContext) -> np.ndarray:
         return self.select(ctx) if self.select is not None else ctx.records(self.panel, "val")
 
+    def store(self, ctx: RunContext) -> Store:
+        """The store of the targets, opened as `pbbench run` opens it."""
+        return {"mpm": ctx.mpm_store, "scans": ctx.real_store}.get(self.panel, lambda: ctx.store(self.panel))()
+
+    def view(self, ctx: RunContext) -> TransitionView:
+        """The targets with their history windows, as the protocol reads them (labels included)."""
+        if self.protocol == "real":
+            return real_protocol.RealView(self.store(ctx), self.records(ctx))
+        return TransitionView(self.store(ctx), self.records(ctx), window=self.window, k=self.k)
+
+    def train_records(self, ctx: RunContext) -> dict[str, list[int]]:
+        """{name: record numbers} the in-repo models learn from (the manifest's ``train``)."""
+        if self.protocol == "mpm":  # one model per held-out material group, trained on the other groups
+            return {f"fold{f.held_out}": f.train.tolist() for f in mpm_folds(self.store(ctx))}
+        if self.protocol == "real":
+            return {s: real_tables.split_records(self.store(ctx))[s].tolist() for s in self.train_splits}
+        return {s: ctx.records(self.train_panel, s).tolist() for s in self.train_splits}
+
 
 def _revisit(gap: int) -> Callable[[RunContext], np.ndarray]:
     def select(ctx: RunContext) -> np.ndarray:  # table3's targets of one gap
@@ -72,6 +105,29 @@ def _revisit(gap: int) -> Callable[[RunContext], np.ndarray]:
         return idx.index[(idx["split"] == "val") & (idx["matched_group"] >= 0)
                          & (idx["scenario"] == f"revisit:gap{gap}")].to_numpy()
     return select
+
+
+def mpm_folds(store: Store) -> list[Fold]:
+    """The MPM tables' folds (``pbdata.splits.Fold``) that hold targets, each with ``test`` cut to its
+    targets (valid, scoop 5 on), in the order ``tables.mpm.fold_errors`` evaluates them."""
+    idx = store.index()
+    folds = []
+    for fold in material_folds(idx[idx["valid"].astype(bool)]):
+        held = fold.test[mpm_protocol.target_mask(idx.loc[fold.test])]
+        if len(held):  # a group without a fifth scoop is not eligible (as the tables)
+            folds.append(dataclasses.replace(fold, test=held))
+    if not folds:
+        raise DataError(f"{store.path}: no valid MPM target from scoop {mpm_protocol.FIRST_TARGET_SCOOP} on; the MPM "
+                        "tables need segments of at least five scoops")
+    return folds
+
+
+def _mpm_targets(ctx: RunContext) -> np.ndarray:
+    return np.concatenate([f.test for f in mpm_folds(ctx.mpm_store())])
+
+
+def _real_targets(ctx: RunContext) -> np.ndarray:
+    return real_tables.split_records(ctx.real_store())["heldout"]
 
 
 TARGET_SETS = {s.name: s for s in (
@@ -83,6 +139,9 @@ TARGET_SETS = {s.name: s for s in (
     TargetSet("onestep-revisit-gap20", "onestep", "revisit", "all", minislope.REVISIT_K, _revisit(20),
               train_panel="revisit"),
     TargetSet("onestep-ablation", "onestep", "ablation", train_panel="ablation"),
+    TargetSet("mpm", "mpm", "mpm", "recent", mpm_protocol.K, _mpm_targets, train_panel="mpm"),
+    TargetSet("real", "real", "scans", "recent", real_protocol.K, _real_targets, train_splits=("train", "dev"),
+              train_panel="scans"),
 )}
 TABLE_SETS = {
     "table1": ("onestep", "rollout", "decision"),
@@ -91,9 +150,13 @@ TABLE_SETS = {
     "table6": ("onestep-ablation",),
     "fig-rollout": ("rollout",),
     "fig-decision": ("decision",),
+    "table4": ("mpm",),
+    "table5": ("real",),
+    "table7": ("mpm",),
+    "table8": ("mpm",),
+    "table9": ("mpm",),
 }
-"""The target sets each scorable table reads (tables of the four tiles-trained models and the
-one-step studies); the MPM and scan tables are not scorable from outside yet."""
+"""The target sets each scorable table reads (module docstring: what is not scorable, and why)."""
 
 PREDICTION_FIELDS = {
     "onestep": {"delta_m": ((*CROP_SHAPE,), "post - pre height [m]"),
@@ -101,6 +164,10 @@ PREDICTION_FIELDS = {
     "rollout": {"delta_m": ((ROLLOUT_STEPS, *CROP_SHAPE), "per step post - pre height [m]"),
                 "outcome": ((ROLLOUT_STEPS, 4), "per step [V m3, F kN, q m3, R m3]")},
     "decision": {"score": ((CANDIDATES,), "score per candidate [utility units]; the highest is selected")},
+    "mpm": {"delta_m": ((*CROP_SHAPE,), "post - pre height [m]"),
+            "outcome": ((4,), "[V m3, F kN, q m3, R m3]; V and F are scored, q and R any finite value")},
+    "real": {"delta_m": ((*CROP_SHAPE,), "post - pre height [m]"),
+             "outcome": ((4,), "[V m3, F kN, q m3, R m3]; only V is scored, the rest any finite value")},
 }
 """Per protocol: predicted array -> (shape after the row axis, meaning). Beside them every set has
 ``record`` (int64) and ``store_hash`` (str) of the key shape: (N,) or, for rollout, (E,)."""
@@ -109,7 +176,8 @@ PREDICTION_FIELDS = {
 def table_sets(table: str) -> tuple[TargetSet, ...]:
     """The target sets of ``table``; RunError naming the scorable tables for another name."""
     if table not in TABLE_SETS:
-        raise RunError(f"{table!r}: not a table scored from predictions; scorable: {', '.join(TABLE_SETS)}")
+        raise RunError(f"{table!r}: not a table scored from predictions (its rows edit or difference the in-repo "
+                       f"models, or run an environment in the loop); scorable: {', '.join(TABLE_SETS)}")
     return tuple(TARGET_SETS[n] for n in TABLE_SETS[table])
 
 
@@ -134,7 +202,7 @@ def target_inputs(ctx: RunContext, ts: TargetSet) -> dict[str, np.ndarray]:
     step 1; ``action`` (E, S, 8), ``transform`` (E, S, 3) of every step; the evidence ``hist_*``
     (E, K, ...) with K = ``measured`` (0: no evidence, the first step is the local prior's).
     """
-    store = ctx.store(ts.panel)
+    store = ts.store(ctx)
     if ts.protocol == "rollout":
         rows, measured = rollout_records(ctx)
         view = TransitionView(store, rows.ravel(), window="none")
@@ -152,8 +220,10 @@ def target_inputs(ctx: RunContext, ts: TargetSet) -> dict[str, np.ndarray]:
         if not measured:
             out |= {k: v[:, :0] for k, v in ev.items() if k.startswith("hist_")}  # (E, 0, ...)
     else:
-        view = TransitionView(store, ts.records(ctx), window=ts.window, k=ts.k)
+        view = ts.view(ctx)
         out = _inputs(view.batch(np.arange(len(view))))
+        if ts.protocol == "mpm":  # the fold a target is held out in: its model never saw this group
+            out["heldout_group"] = view.index["material_group"].to_numpy()[view.records].astype(np.int64)
     out["store_hash"] = np.full(out["record"].shape[:1], store.content_hash)
     return out
 
@@ -173,7 +243,9 @@ def export_targets(table: str, out: Path, ctx: RunContext) -> Path:
     for ts in sets:
         arrays = target_inputs(ctx, ts)
         np.savez(out / f"{ts.name}.npz", **arrays)
-        store, train_store = ctx.store(ts.panel), ctx.store(ts.train_panel)
+        store = train_store = ts.store(ctx)
+        if ts.train_panel != ts.panel:
+            train_store = ctx.store(ts.train_panel)
         manifest["sets"][ts.name] = {
             "protocol": ts.protocol, "file": f"{ts.name}.npz", "rows": int(len(arrays["record"])),
             "store": {"panel": ts.panel, "path": str(store.path), "content_hash": store.content_hash},
@@ -181,7 +253,7 @@ def export_targets(table: str, out: Path, ctx: RunContext) -> Path:
             "k": ts.k if ts.protocol != "rollout" else int(arrays["measured"]),
             "predict": {k: [list(shape), what] for k, (shape, what) in PREDICTION_FIELDS[ts.protocol].items()},
             "train": {"panel": ts.train_panel, "path": str(train_store.path), "content_hash": train_store.content_hash,
-                      "records": {s: ctx.records(ts.train_panel, s).tolist() for s in ts.train_splits}},
+                      "records": ts.train_records(ctx)},
         }
     tmp = manifest_path.with_suffix(".partial")
     tmp.write_text(json.dumps(manifest, indent=1))

@@ -160,7 +160,7 @@ def test_prediction_file_format_errors(bench, tmp_path):
     with pytest.raises(DataError, match="already exists"):
         _rewrite(bench, wrong, lambda s: s)
     with pytest.raises(RunError, match="not a table scored from predictions"):
-        score.score_files("table4", [bench["local"]], bench["ctx"])
+        score.score_files("fig-persistence", [bench["local"]], bench["ctx"])
 
 
 def test_manifest_is_json_with_the_prediction_fields(bench):
