@@ -23,7 +23,7 @@ import torch
 
 from pbbench import leaderboard as lb
 from pbbench import predictions as pr
-from pbbench.context import RunContext, check_device, key_of
+from pbbench.context import RunContext, check_device
 from pbbench.data import to_torch
 from pbbench.errors import DataError, RunError
 from pbbench.models.ablation import ARM_LABELS, ARMS
@@ -42,7 +42,7 @@ from pbbench.train import (
     train_arm,
     train_decision_head,
 )
-from pbbench.train.mpm import MPM_MODEL, MPM_TRAIN, train_fold
+from pbbench.train.mpm import train_fold
 from pbdata.dataset import TransitionView
 from pbdata.scale import Scale
 from pbdata.utility import utility
@@ -298,8 +298,7 @@ def _mpm_fold_model(ctx: RunContext, fold, seed: int, condition: str):
     trained there by ``train_fold`` when missing."""
     store = ctx.mpm_store()
     scale = ctx.train_config(0).epoch_scale
-    key = [store.content_hash, fold.held_out, seed, ctx.scale, scale, MPM_TRAIN, MPM_MODEL]  # fold_errors' key
-    out_dir = ctx.root / ctx.scale / "ckpt" / "mpm" / key_of(*key, ctx.device) / f"fold{fold.held_out}"
+    out_dir = mpm_tables.fold_dir(mpm_tables.fold_key(store, fold.held_out, seed, ctx), fold.held_out, ctx)
     path = out_dir / condition.replace(" ", "_") / f"seed{seed}" / "model.pt"
     if path.is_file():
         return load_checkpoint(path, ctx.device)[0]
@@ -326,7 +325,7 @@ def _real_models(ctx: RunContext, seed: int) -> dict:
     ``tables.real.seed_errors`` does (table5 caches errors, not weights)."""
     store = ctx.real_store()
     views = {s: real.RealView(store, r) for s, r in real_tables.split_records(store).items()}
-    local, pb, _ = real_tables._train_selected(ctx, TensorData.from_view(views["train"], ctx.device), views, seed)
+    local, pb, _ = real_tables.train_selected(ctx, TensorData.from_view(views["train"], ctx.device), views, seed)
     return {"local": local, "pilebelief": pb}
 
 

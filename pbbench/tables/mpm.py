@@ -10,6 +10,8 @@ scene-seed groups, then over the groups of a material, then over materials
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 
@@ -40,6 +42,16 @@ PAPER_TABLE9 = {"Local": (69.238, 108.976, 5.503), "In-view history": (42.101, 8
 SOURCE_15M = "mpm-15m"
 
 
+def fold_key(store, held_out: int, seed: int, ctx: RunContext) -> list:
+    """Cache key of one MPM fold's training and errors (also its checkpoint folder's name)."""
+    return [store.content_hash, held_out, seed, ctx.scale, ctx.train_config(0).epoch_scale, MPM_TRAIN, MPM_MODEL]
+
+
+def fold_dir(key: list, held_out: int, ctx: RunContext) -> Path:
+    """Folder of one MPM fold's checkpoints (``train_fold`` writes ``<condition>/seed<s>/model.pt`` there)."""
+    return ctx.root / ctx.scale / "ckpt" / "mpm" / key_of(*key, ctx.device) / f"fold{held_out}"
+
+
 def fold_errors(ctx: RunContext) -> dict[int, pd.DataFrame]:
     """{seed: per-target errors of every fold} with a ``condition`` column (Local, Fixed first
     three, Recent three, In-view history); trained and evaluated once, then cached."""
@@ -55,11 +67,10 @@ def fold_errors(ctx: RunContext) -> dict[int, pd.DataFrame]:
             if len(held) == 0:  # a group without a fifth scoop is not eligible (paper: six of seven)
                 continue
 
-            key = [store.content_hash, fold.held_out, seed, ctx.scale, scale, MPM_TRAIN, MPM_MODEL]
+            key = fold_key(store, fold.held_out, seed, ctx)
 
             def compute(fold=fold, held=held, seed=seed, key=key):
-                models = train_fold(store, fold.train, seed, ctx.device, scale,
-                                    ctx.root / ctx.scale / "ckpt" / "mpm" / key_of(*key, ctx.device) / f"fold{fold.held_out}")
+                models = train_fold(store, fold.train, seed, ctx.device, scale, fold_dir(key, fold.held_out, ctx))
                 parts = [mpm.target_errors(models[label], store, held, window, ctx.device, index=idx).assign(condition=label)
                          for label, window in CONDITIONS.items()]
                 parts.append(mpm.target_errors(models["Recent three"], store, held, "recent", ctx.device,

@@ -78,7 +78,7 @@ def capacity_width(pilebelief_params: int) -> int:
     return lo
 
 
-def _train_selected(ctx: RunContext, data: dict, views: dict, seed: int, width: int | None = None):
+def train_selected(ctx: RunContext, data: dict, views: dict, seed: int, width: int | None = None):
     """(Local or widened Local, PileBelief or None, {label: chosen epoch fraction, dev J_real})."""
 
     base = ctx.train_config(seed).epoch_scale
@@ -122,8 +122,8 @@ def seed_errors(ctx: RunContext) -> dict[int, dict]:
 
         def compute(seed=seed):
             data = TensorData.from_view(views["train"], ctx.device)
-            local, pb, chosen = _train_selected(ctx, data, views, seed)
-            wide, _, chosen_w = _train_selected(ctx, data, views, seed, width)
+            local, pb, chosen = train_selected(ctx, data, views, seed)
+            wide, _, chosen_w = train_selected(ctx, data, views, seed, width)
             held = views["heldout"]
             parts = {"Local": real.target_errors(local, held, ctx.device),
                      "Capacity-matched Local": real.target_errors(wide, held, ctx.device),
