@@ -18,6 +18,7 @@ from pbbench.tables.drift import DRIFT_DESCRIPTIONS, DRIFT_TABLES
 from pbbench.tables.minislope import fig_decision, fig_persistence, fig_rollout, table1, table2, table3, table6
 from pbbench.tables.mpm import MPM_TABLES
 from pbbench.tables.real import REAL_TABLES
+from pbbench.tables.transfer import TRANSFER_DESCRIPTIONS, TRANSFER_TABLES
 
 TABLES: dict[str, Callable[[RunContext], tuple[list[lb.Row], dict]]] = {
     "table1": table1, "table2": table2, "table3": table3, "table6": table6,
@@ -27,6 +28,7 @@ TABLES.update(DRIFT_TABLES)  # drift (beyond the paper; run by name, not in `all
 TABLES.update(MPM_TABLES)  # table4, table7, table8, table9 (Newton/MPM)
 TABLES.update(REAL_TABLES)  # table5 (scan data: --store scans=PATH, else simulated scans)
 TABLES["closed-loop"] = closed_loop  # beyond the paper; not in `all`
+TABLES.update(TRANSFER_TABLES)  # transfer (beyond the paper; MiniSlope and MPM; not in `all`)
 FIGURES = ("fig-ambiguity", "fig-terrain")
 """Data figures drawn from one store each (no training)."""
 NAMES = tuple(TABLES) + FIGURES + ("signal", "claims", "all")
@@ -51,6 +53,7 @@ DESCRIPTIONS = {
     "signal": "hidden-state signal report of the matched panels (signal.md; no training)",
     "claims": "the paper's claims against the leaderboards at this scale (claims.md)",
     **DRIFT_DESCRIPTIONS,
+    **TRANSFER_DESCRIPTIONS,
     "all": "signal, every MiniSlope table and figure, then claims (MPM tables and table5 run by name)",
 }
 """One line per name for `pbbench run --list`."""
