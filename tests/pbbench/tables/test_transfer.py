@@ -19,8 +19,10 @@ from pbbench.context import RunContext
 from pbbench.errors import ConfigError
 from pbbench.protocols import mpm
 from pbbench.tables import transfer as tr
-from pbbench.train.mpm import CONDITIONS
-from pbbench.train.transfer import fine_tune_fold
+from pbbench.train.config import TrainConfig
+from pbbench.train.data import TensorData
+from pbbench.train.mpm import CONDITIONS, MPM_TRAIN
+from pbbench.train.transfer import fine_tune_fold, fine_tune_local
 from pbdata.splits import material_folds
 from pbdata.store import Store
 
@@ -132,6 +134,21 @@ def test_fine_tuning_is_deterministic_by_seed(mpm_path, tmp_path_factory):  # no
     assert all(torch.equal(v, pretrained.state_dict()[k]) for k, v in before.items())
 
 
+def test_fine_tuning_starts_from_the_pretrained_prior_with_the_mpm_outcome_scales(tmp_path_factory):
+    """With no stage-one epoch the fine-tuned prior is the MiniSlope prior's weights exactly, its
+    outcome normalisation replaced by the MPM protocol's fixed scales (mean 0)."""
+    ctx = RunContext(root=tmp_path_factory.getbasetemp() / "bench", progress=False)
+    pretrained, _ = tr.pretrained_local(ctx, 0)
+    data = TensorData({"x": torch.zeros(2)})
+    cfg = TrainConfig(**{**MPM_TRAIN, "local_epochs": 0})
+    tuned = fine_tune_local(pretrained, data, cfg)
+    weights = {k: v for k, v in pretrained.state_dict().items() if "outcome_" not in k}
+    assert weights and all(torch.equal(v, tuned.state_dict()[k]) for k, v in weights.items())
+    assert torch.equal(tuned.prior.outcome_mean, torch.zeros(4))
+    assert torch.allclose(tuned.prior.outcome_scale, torch.tensor(MPM_TRAIN["outcome_scales"]))
+    assert not torch.allclose(pretrained.prior.outcome_scale, tuned.prior.outcome_scale)  # MiniSlope's own stats
+
+
 @pytest.mark.parametrize("fractions", [(0.0,), (1.5,), ("half",), ()])
 def test_a_bad_fraction_is_a_one_line_error_before_any_work(fractions, tmp_path):
     ctx = RunContext(root=tmp_path, progress=False, store_paths={"mpm": tmp_path / "none.zarr"})
@@ -182,7 +199,7 @@ def test_a_partial_mpm_store_is_marked_and_kept_out_of_leaderboards(tmp_path, mo
 @pytest.mark.slow
 def test_table1_checkpoint_and_local_only_pretraining_agree(tmp_path):
     """The pretrained prior is table1's Local checkpoint when table1 ran, else the Local prior trained
-    alone: the same weights either way (about 60 s of CPU: table1's four models train)."""
+    alone: the same weights either way (about 12 s of CPU: table1's four models train at smoke scale)."""
     alone, source = tr.pretrained_local(RunContext(root=tmp_path / "a", progress=False), 0)
     assert source == "trained here (local only)"
     ctx = RunContext(root=tmp_path / "b", progress=False)
