@@ -1,6 +1,7 @@
 """The transfer study end to end at smoke scale on test_mpm_tables.py's MPM store (three materials, a
-10 m and a 15 m six-scoop segment each): its rows, MPM alone at fraction 1.0 against table4 run
-apart, nested subsets, determinism by seed, and one-line errors on bad input."""
+10 m and a 15 m six-scoop segment each): its rows, MPM alone at fraction 1.0 against table4 (in the
+same root; run apart, slow), nested subsets, determinism by seed, the pretrained start, and one-line
+errors on bad input."""
 
 from __future__ import annotations
 
