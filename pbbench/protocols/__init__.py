@@ -1,6 +1,13 @@
 """Evaluation protocols of the paper's tables; each a module (SPEC §7)."""
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import torch
+
+from pbbench.data import to_torch
+from pbdata.dataset import TransitionView
 from pbdata.errors import StoreError
 
 
@@ -23,3 +30,18 @@ def require_store(store, generator: str, needed_by: str, whole: bool = True) -> 
                          f"pass one made with {make}")
     if whole and (partial := store.partial_problem()) is not None:
         raise StoreError(f"{partial}; refusing to score it for {needed_by}")
+
+
+def predicted_batches(model, view: TransitionView, device: str = "cpu", batch_size: int = 64,
+                      intervene: Callable[[dict], dict] | None = None) -> Iterator[tuple[dict[str, np.ndarray], object]]:
+    """(numpy batch, ``model.predict_batch`` of it) for each batch of ``view``'s targets in order, in
+    eval mode and without gradients. ``intervene`` edits the torch batch before prediction (evidence
+    interventions); the numpy batch, whose targets are scored, is never edited."""
+    model.eval()
+    for b in view.batches(batch_size):
+        batch = to_torch(b, device)
+        if intervene is not None:
+            batch = intervene(dict(batch))
+        with torch.no_grad():  # left before the yield: grad mode is global, the caller's loop keeps its own
+            pred = model.predict_batch(batch)
+        yield b, pred

@@ -15,9 +15,8 @@ import numpy as np
 import pandas as pd
 import torch
 
-from pbbench.data import to_torch
 from pbbench.features import crop_uv_m
-from pbbench.protocols import require_store
+from pbbench.protocols import predicted_batches, require_store
 from pbbench.protocols.metrics import target_height_mae_m
 from pbbench.stats import paired_bootstrap_ci
 from pbbench.train.mpm import K
@@ -100,14 +99,9 @@ def target_errors(model, store, records: np.ndarray, window: str, device: str = 
 
     index: ``store.index()`` when the caller has it (saves re-reading the store)."""
     require_store(store, "mpm/", "the MPM protocol", whole=False)  # a partial one scores under runs/ only
-    model.eval()
     view = TransitionView(store, records, window=window, k=K)
     rows = []
-    for b in view.batches(64):
-        batch = to_torch(b, device)
-        if intervene is not None:
-            batch = intervene(dict(batch))
-        pred = model.predict_batch(batch)
+    for b, pred in predicted_batches(model, view, device, 64, intervene):
         rows.append(prediction_errors(b, pred.delta_m.cpu().numpy(), pred.outcome.cpu().numpy()))
     return with_groups(pd.concat(rows, ignore_index=True), store.index() if index is None else index)
 

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from pbbench.data import to_torch
-from pbbench.protocols import metrics
+from pbbench.protocols import metrics, predicted_batches
 from pbdata.dataset import TransitionView
 
 Batch = Mapping[str, torch.Tensor]
@@ -24,14 +24,9 @@ def predictions(model, view: TransitionView, device: str = "cpu", batch_size: in
     ``intervene`` edits a torch batch before prediction (evidence interventions, Table 2);
     targets are never edited.
     """
-    model.eval()
     out: dict[str, list] = {k: [] for k in ("delta", "outcome", "target_delta", "target_valid", "target_outcome",
                                             "target_measured", "group")}
-    for b in view.batches(batch_size):
-        batch = to_torch(b, device)
-        if intervene is not None:
-            batch = intervene(dict(batch))
-        pred = model.predict_batch(batch)
+    for b, pred in predicted_batches(model, view, device, batch_size, intervene):
         out["delta"].append(pred.delta_m.cpu().numpy())
         out["outcome"].append(pred.outcome.cpu().numpy())
         out["target_delta"].append(b["target_delta_m"])

@@ -26,8 +26,8 @@ import numpy as np
 import pandas as pd
 import torch
 
-from pbbench.data import to_torch
 from pbbench.errors import DataError
+from pbbench.protocols import predicted_batches
 from pbbench.protocols.metrics import joint_error_real, target_height_mae_m
 from pbdata.dataset import TransitionView
 
@@ -149,13 +149,8 @@ def target_errors(model, view: TransitionView, device: str = "cpu", intervene=No
     """Per-target errors: record, episode_id, height_m (valid-cell MAE of dH), volume_m3 (|V error|, NaN
     where V was not logged)."""
 
-    model.eval()
     rows = []
-    for b in view.batches(64):
-        batch = to_torch(b, device)
-        if intervene is not None:
-            batch = intervene(dict(batch))
-        pred = model.predict_batch(batch)
+    for b, pred in predicted_batches(model, view, device, 64, intervene):
         rows.append(prediction_errors(b, pred.delta_m.cpu().numpy(), pred.outcome.cpu().numpy()))
     return pd.concat(rows, ignore_index=True)
 
