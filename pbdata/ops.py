@@ -22,6 +22,9 @@ Rules:
   them (a selection reads as the data it came from), else ``pbdata.merge`` with each parent's.
 
 Bad input raises ``OpsError`` (one line, the CLI exits 2) before anything is written.
+
+The streaming pieces are public for other writers of derived stores (``pbdata.ops_perf.replicate``):
+``read_records`` (every field of a run of records) and ``batch_groups`` (episodes into write batches).
 """
 
 from __future__ import annotations
@@ -118,8 +121,10 @@ def _create_like(stores: Sequence[Store], out: Path, step: dict, overwrite: bool
                         planned_records=records, provenance=[step])
 
 
-def _read_records(store: Store, rows: np.ndarray) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """Every data and hidden field of record numbers ``rows`` (increasing): (len(rows), ...) each."""
+def read_records(store: Store, rows: np.ndarray) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """(data, hidden): every data and hidden field of record numbers ``rows`` (increasing, non-empty),
+    (len(rows), ...) each; one slice read per field when ``rows`` are consecutive. The streaming read
+    of every operation here and of ``pbdata.ops_perf.replicate``."""
     lo, hi = int(rows[0]), int(rows[-1]) + 1
     sel: slice | np.ndarray = slice(lo, hi) if hi - lo == len(rows) else rows
     data = {n: store.read(n, sel) for n in store.fields}
@@ -127,8 +132,10 @@ def _read_records(store: Store, rows: np.ndarray) -> tuple[dict[str, np.ndarray]
     return data, hidden
 
 
-def _batches(lengths: Sequence[int], batch_records: int) -> list[list[int]]:
-    """Positions of consecutive items grouped so each group holds <= batch_records (at least one item)."""
+def batch_groups(lengths: Sequence[int], batch_records: int) -> list[list[int]]:
+    """Positions 0..len(lengths)-1 of consecutive items (e.g. episodes of ``lengths`` records) grouped so each
+    group holds <= ``batch_records`` records, or one item where a single item holds more: the write batches
+    of every operation here and of ``pbdata.ops_perf.replicate``."""
     out, cur, n = [], [], 0
     for i, k in enumerate(lengths):
         if cur and n + k > batch_records:
@@ -201,7 +208,7 @@ def select(
     last = pd.Series(matched).groupby(ep_of).max()  # episode -> its last matching record
     ranges = [(int(starts[e]), int(r) + 1) for e, r in last.items()]  # records 1..t_last of each episode
     total = sum(hi - lo for lo, hi in ranges)
-    groups = _batches([hi - lo for lo, hi in ranges], batch_records)
+    groups = batch_groups([hi - lo for lo, hi in ranges], batch_records)
     args = {"material_group": list(material_group), "source": list(source), "scenario": list(scenario),
             "collection": list(collection), "valid": valid, "scoop_min": scoop_min, "scoop_max": scoop_max,
             "episode": list(episode), "split": list(split), "split_seed": split_seed}
@@ -210,7 +217,7 @@ def select(
     with _create_like([store], out, step, overwrite, total, len(groups)) as dst:
         for u, group in enumerate(groups, start=1):
             rows = np.concatenate([np.arange(*ranges[i]) for i in group])
-            data, hidden = _read_records(store, rows)
+            data, hidden = read_records(store, rows)
             eps, pos = [], 0
             for i in group:
                 k = ranges[i][1] - ranges[i][0]
@@ -270,7 +277,7 @@ def merge(inputs: Sequence[str | os.PathLike], out: str | os.PathLike, *, overwr
             seen.add(key[0])
     order = sorted(keys, key=lambda k: new_id[k])
     total = sum(entries[k][2] for k in order)
-    groups = _batches([entries[k][2] for k in order], batch_records)
+    groups = batch_groups([entries[k][2] for k in order], batch_records)
     relabel, regrouped = _matched_groups(stores)
     step = _step("merge", {"inputs": len(stores)}, stores, renamed=renamed, regrouped=regrouped,
                  duplicates_dropped=sum(s.n_episodes for s in stores) - len(keys))
@@ -329,7 +336,7 @@ def _merge_batch(stores, keys, entries, new_id, relabel) -> list[EpisodeColumns]
         starts = s.episode_starts()
         ks = sorted(ks, key=lambda k: entries[k][1])
         rows = np.concatenate([np.arange(starts[entries[k][1]], starts[entries[k][1] + 1]) for k in ks])
-        data, hidden = _read_records(s, rows)
+        data, hidden = read_records(s, rows)
         pos = 0
         for k in ks:
             n = entries[k][2]

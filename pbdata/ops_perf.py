@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pbdata.ops import EpisodeColumns, _batches, _read_records
+from pbdata.ops import EpisodeColumns, batch_groups, read_records
 from pbdata.schema import REQUIRED_FIELDS
 from pbdata.store import RECORD_SHARD, Store
 
@@ -67,7 +67,7 @@ def replicate(src: str | os.PathLike, out: str | os.PathLike, records: int, firs
     copies = -(-records // store.n_records)
     plan = [(c, e) for c in range(first_copy, first_copy + copies) for e in range(len(lengths))]
     total = int(lengths.sum()) * copies
-    groups = _batches([int(lengths[e]) for _, e in plan], batch_records)
+    groups = batch_groups([int(lengths[e]) for _, e in plan], batch_records)
     optional = [n for n in store.fields if n not in REQUIRED_FIELDS]
     hidden = {n: (d, tuple(s)) for n, (d, s) in store.meta["hidden_fields"].items()}
     with Store.create(out, generator=store.meta["generator"], config=store.config, optional_fields=optional,
@@ -81,7 +81,7 @@ def replicate(src: str | os.PathLike, out: str | os.PathLike, records: int, firs
             for c in sorted({plan[i][0] for i in group}):  # one read per copy: its episodes are consecutive
                 e = [plan[i][1] for i in group if plan[i][0] == c]
                 lo = int(starts[e[0]])
-                data, hid = _read_records(store, np.arange(lo, int(starts[e[-1] + 1])))
+                data, hid = read_records(store, np.arange(lo, int(starts[e[-1] + 1])))
                 data["episode_id"] = data["episode_id"] + c * id_step
                 g = data["matched_group"]
                 data["matched_group"] = np.where(g >= 0, g + c * group_step, g).astype(g.dtype)
