@@ -8,7 +8,7 @@ from the fifth scoop and aggregated within scene-seed groups, then materials. Tw
 - **MPM alone**: ``train_fold`` on a nested seeded subset of the fold's training records; at
   fraction 1.0 it is table4's fold work itself (same cache, same numbers);
 - **Fine-tuned**: the same, its local prior starting from the MiniSlope Local prior of table1
-  (tiles training split, same seed; ``pretrained_local``), ``pbbench.train.transfer.fine_tune_fold``.
+  (tiles training split, same seed; ``pretrained_local``): ``train_fold(..., pretrained=)``.
 
 Rows: each arm's H mm, V L, F kN per condition and fraction (mean and t interval over seeds), the
 paired difference fine-tuned minus MPM alone per seed, and the training records per fold.
@@ -33,7 +33,6 @@ from pbbench.tables import mpm as mpm_tables
 from pbbench.train import load_checkpoint
 from pbbench.train.config import derive_seed
 from pbbench.train.mpm import CONDITIONS, train_fold
-from pbbench.train.transfer import fine_tune_fold
 from pbdata.errors import StoreError
 from pbdata.splits import material_folds
 from pbdata.store import Store
@@ -188,7 +187,7 @@ def collect_errors(ctx: RunContext, fractions: Sequence[float]) -> tuple[dict, d
                         else:
                             if pretrained is None:
                                 pretrained, info["pretrained"][seed] = pretrained_local(ctx, seed)
-                            models = fine_tune_fold(store, sub, seed, pretrained, ctx.device, scale, out_dir)
+                            models = train_fold(store, sub, seed, ctx.device, scale, out_dir, pretrained)
                         return _score(models, store, held, ctx.device, idx)
 
                     frame = pd.DataFrame(ctx.cached("transfer-fold", key, compute))
@@ -244,7 +243,7 @@ def transfer_study(ctx: RunContext, fractions: Sequence[float] = FRACTIONS) -> t
         "pretrain": {"panel": PRETRAIN_PANEL, "split": PRETRAIN_SPLIT, "model": "local prior of table1",
                      "train": meta_train(ctx), "source": {str(k): v for k, v in info["pretrained"].items()}},
         "fine_tune": "local prior from the pretrained weights, MPM budget and fixed outcome scales; the recursive "
-                     "PileBelief trained around it from its seeded initialisation (pbbench.train.transfer)",
+                     "PileBelief trained around it from its seeded initialisation (pbbench.train.mpm.train_fold)",
         "layout": info["layout"]}
     return rows_of(errors, info, fractions), meta
 

@@ -8,8 +8,8 @@
 - ``ddp``: the stages in several processes with DistributedDataParallel (``torchrun``): each rank
   reads its own shard of the records and trains on its members of every global batch; weights
   equal the one-process run's up to summation order;
-- ``ablation``, ``mpm``, ``decision_head``: the information-ablation arms, one MPM fold,
-  the candidate-scoring head;
+- ``ablation``, ``mpm``, ``decision_head``: the information-ablation arms, one MPM fold (its
+  local prior fresh or fine-tuned from given weights), the candidate-scoring head;
 - ``speed``: training throughput (``pbbench perf train``).
 
 Seeds come from ``TrainConfig.seed`` only, through ``derive_seed``. Protocols evaluate what
@@ -30,6 +30,7 @@ from pbbench.train.stages import (
     FrozenCache,
     adamw,
     exposed_events,
+    fine_tune_local,
     load_or_train,
     local_step,
     residual_step,
@@ -44,7 +45,7 @@ __all__ = [
     "TensorData", "group_batches", "outcome_normalisation", "record_batches",
     "decision_loss", "height_l1", "loss_counts", "loss_terms", "matched_loss", "outcome_l1",
     "FrozenCache", "adamw", "exposed_events", "local_step", "residual_step", "rollout_step",
-    "train_local", "train_history", "train_models", "load_or_train",
+    "train_local", "fine_tune_local", "train_history", "train_models", "load_or_train",
     "CHECKPOINT_FORMAT", "key_of", "load_checkpoint", "save_checkpoint",
     "ablation_inputs", "train_arm", "train_fold", "train_decision_head", "calibrate",
     "measure_data_speed",

@@ -1,5 +1,6 @@
 """Training of one Newton/MPM fold (paper App. C.2): a local prior, then the recursive PileBelief
-around it once per history window (the MPM tables' conditions).
+around it once per history window (the MPM tables' conditions). The transfer study's fine-tuned arm
+(docs/transfer.md) is the same fold with stage one starting from a given local prior (``pretrained``).
 
 Budget ``MPM_TRAIN``: 80 epochs, batch 16, AdamW 2e-4, weight decay 1e-5, clip 5, final epoch;
 MAE scales 0.1 m, 0.2 m3, 20 kN (L1: smooth-L1 with a tiny beta); no matched groups in MPM.
@@ -11,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pbbench.models import WorldModel
+from pbbench.models import LocalModel, WorldModel
 from pbbench.train.checkpoint import save_checkpoint
 from pbbench.train.config import TrainConfig, configure_torch
 from pbbench.train.data import TensorData
-from pbbench.train.stages import train_history, train_local
+from pbbench.train.stages import fine_tune_local, train_history, train_local
 from pbdata.dataset import TransitionView
 from pbdata.store import Store
 
@@ -40,25 +41,29 @@ K = 3
 
 
 def train_fold(store: Store, train_records: np.ndarray, seed: int, device: str = "cpu", epoch_scale: float = 1.0,
-               out_dir: str | Path | None = None) -> dict[str, WorldModel]:
+               out_dir: str | Path | None = None, pretrained: LocalModel | None = None) -> dict[str, WorldModel]:
     """{condition: model} of one fold: one local prior, then the recursive PileBelief trained
     twice around it from the same initialisation and batch order, once per window.
 
     store: an MPM store (callers check it, e.g. ``RunContext.mpm_store``); checkpoints go to
-    ``out_dir/<condition with _ for spaces>/seed<s>/model.pt`` when given.
+    ``out_dir/<condition with _ for spaces>/seed<s>/model.pt`` when given. pretrained: a Local model
+    (the transfer study's MiniSlope prior) that stage one fine-tunes (``fine_tune_local``: a copy, with
+    the same budget, batch order and fixed outcome scales) instead of training a fresh seeded prior;
+    the PileBelief stages are the same either way.
     """
     cfg = TrainConfig(seed=seed, device=device, epoch_scale=epoch_scale, model_configs={"pilebelief": MPM_MODEL},
                       **MPM_TRAIN)
     configure_torch(cfg)
     views = {w: TransitionView(store, train_records, window=w, k=K) for w in ("first", "recent")}
     data = {w: TensorData.from_view(v, device) for w, v in views.items()}
-    local, _ = train_local(data["recent"], cfg)  # current inputs only: the window does not matter
+    # current inputs only: the window does not matter
+    local = train_local(data["recent"], cfg)[0] if pretrained is None else fine_tune_local(pretrained, data["recent"], cfg)
     models = {"Local": local}
     for label, w in CONDITIONS.items():
         if w != "none":
             models[label], _ = train_history("pilebelief", local.prior, data[w], cfg)
     if out_dir is not None:
+        extra = {"train_records": len(train_records)} | ({} if pretrained is None else {"pretrained": "minislope local prior"})
         for label, m in models.items():
-            save_checkpoint(Path(out_dir) / label.replace(" ", "_") / f"seed{seed}" / "model.pt", m, cfg,
-                            {"train_records": len(train_records)})
+            save_checkpoint(Path(out_dir) / label.replace(" ", "_") / f"seed{seed}" / "model.pt", m, cfg, extra)
     return models

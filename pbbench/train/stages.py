@@ -1,6 +1,6 @@
 """The three training stages of the world models (paper Sec. 4.4, App. A.3).
 
-1. local prior (``train_local``): AdamW 8e-4, 35 epochs, batch 64;
+1. local prior (``train_local``; ``fine_tune_local`` from given weights): AdamW 8e-4, 35 epochs, batch 64;
 2. residual stage (``train_history``, each history model): frozen prior, AdamW 6e-4, 50
    epochs, eight matched groups per update, dense and sparse reads alternating update by update;
 3. rollout stage: 18 epochs at 1.5e-4 where the latest history event of every target is
@@ -19,6 +19,7 @@ every other rank and trains on the members of each that it holds.
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -256,10 +257,18 @@ def shard_data(data: TransitionView | TensorData, cfg: TrainConfig) -> TensorDat
     return data.shard(held) if isinstance(data, TensorData) else TensorData.from_view(data, cfg.device, rows=held)
 
 
-def train_local(data: TensorData, cfg: TrainConfig) -> tuple[LocalModel, list[dict[str, float]]]:
-    """Stage one: a fresh local prior trained on ``data``; returns the Local model and epoch losses."""
+def train_local(data: TensorData, cfg: TrainConfig,
+                init: LocalModel | None = None) -> tuple[LocalModel, list[dict[str, float]]]:
+    """Stage one: a fresh seeded local prior trained on ``data``, or with ``init`` a copy of that Local
+    model trained on (``init`` is untouched; ``fine_tune_local``); returns the Local model and epoch
+    losses. Outcome normalisation "train" and "fixed" replace a copy's own."""
     data = shard_data(data, cfg)
-    model = seeded_model("local", cfg)
+    if init is None:
+        model = seeded_model("local", cfg)
+    else:
+        model = copy.deepcopy(init).to(cfg.device)
+        for p in model.prior.parameters():
+            p.requires_grad_(True)
     if cfg.outcome_norm == "train":
         # the store's saved statistics of the whole training set; under DDP rank 0 computes and
         # saves them first when absent (one streaming pass), the other ranks then read them
@@ -279,6 +288,17 @@ def train_local(data: TensorData, cfg: TrainConfig) -> tuple[LocalModel, list[di
         _log(cfg, "local", "local", epoch, n, history[-1], t0)
     model.eval()
     return model, history
+
+
+def fine_tune_local(pretrained: LocalModel, data: TensorData, cfg: TrainConfig) -> LocalModel:
+    """A copy of ``pretrained`` trained by stage one of ``cfg`` on ``data`` (``pretrained`` is untouched),
+    with ``train_local``'s batch order; its outcome normalisation is set to ``cfg``'s fixed scales first.
+
+    ``cfg.outcome_norm`` must be "fixed" (the MPM protocol's): a statistic of the new data would differ
+    between the transfer study's arms only by name, and the MPM protocol uses none."""
+    if cfg.outcome_norm != "fixed":
+        raise ValueError(f"fine_tune_local: outcome_norm must be 'fixed' (the MPM protocol's), got {cfg.outcome_norm!r}")
+    return train_local(data, cfg, init=pretrained)[0]
 
 
 def train_history(name: str, prior: LocalPrior, data: TensorData,

@@ -22,8 +22,8 @@ from pbbench.protocols import mpm
 from pbbench.tables import transfer as tr
 from pbbench.train.config import TrainConfig
 from pbbench.train.data import TensorData
-from pbbench.train.mpm import CONDITIONS, MPM_TRAIN
-from pbbench.train.transfer import fine_tune_fold, fine_tune_local
+from pbbench.train.mpm import CONDITIONS, MPM_TRAIN, train_fold
+from pbbench.train.stages import fine_tune_local
 from pbdata.splits import material_folds
 from pbdata.store import Store
 
@@ -126,7 +126,7 @@ def test_fine_tuning_is_deterministic_by_seed(mpm_path, tmp_path_factory):  # no
 
     def errors(seed):
         sub = tr.nested_subset(fold.train, 0.25, seed, fold.held_out)
-        models = fine_tune_fold(store, sub, seed, pretrained, epoch_scale=0.02)
+        models = train_fold(store, sub, seed, epoch_scale=0.02, pretrained=pretrained)
         return pd.concat([mpm.target_errors(models[c], store, held, w).assign(condition=c) for c, w in CONDITIONS.items()])
 
     a, b, other = errors(0), errors(0), errors(1)
