@@ -37,6 +37,15 @@ NON_PANEL_STORES = ("mpm", "scans")
 """Store names besides the MiniSlope panels: the Newton/MPM collection and table5's scan store."""
 STORE_NAMES = tuple(panels.PANELS) + NON_PANEL_STORES
 """Names a store can be given under (`--store NAME=PATH`, ``<data_dir>/<NAME>.zarr``)."""
+STORE_READERS: dict[str, tuple[str, ...]] = {}
+"""Store name -> the `pbbench run` names that read it, for the missing-store errors; filled by the table
+registry (``pbbench.tables.READERS``, a module that imports this one) from its `--list` lines."""
+
+
+def _readers(name: str, fallback: str) -> str:
+    """The names that read store ``name`` (``STORE_READERS``) as "a, b and c", else ``fallback``."""
+    names = STORE_READERS.get(name, ())
+    return " and ".join(filter(None, (", ".join(names[:-1]), names[-1]))) if names else fallback
 
 
 def _make_hint(name: str, scale: str, path: Path) -> str:
@@ -232,14 +241,15 @@ class RunContext:
         A partial collection (a GPU window's, docs/mpm.md) is scored too; its tables go under
         runs/, never to leaderboards/ (``tables.run``)."""
         if "mpm" not in self._stores:
-            needed_by = "table4, table7, table8 and table9"
+            needed_by = _readers("mpm", "the MPM tables")
             user = self.user_path("mpm")
             if user is not None:
                 store = self._open_user("mpm", user, "mpm/", needed_by, whole=False)
             else:
                 path = self.mpm_default_path()
                 if not path.exists():
-                    raise RunError(f"{path}: no MPM store; make one with {_make_hint('mpm', self.scale, path)} "
+                    raise RunError(f"{path}: no MPM store ({needed_by} read it); make one with "
+                                   f"{_make_hint('mpm', self.scale, path)} "
                                    "or pass --store mpm=PATH")
                 store = Store.open(path)
                 require_store(store, "mpm/", needed_by, whole=False)

@@ -4,15 +4,17 @@ One module per data family: ``minislope`` (table1-3, table6 and the figure studi
 controlled panels), ``mpm`` (table4, table7-9 on the Newton/MPM collection), ``real`` (table5 on
 scan data). Each recipe takes a ``RunContext`` and returns ``(rows, meta)``; ``pbbench.runner``
 runs them, caches their work and writes the leaderboards. A new table is one function here and one
-entry in ``TABLES`` and ``DESCRIPTIONS``.
+entry in ``TABLES`` and ``DESCRIPTIONS``, whose last parenthesis names the stores it reads
+(``stores_read``; ``READERS`` inverts it for ``RunContext``'s missing-store errors).
 """
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 
 from pbbench import leaderboard as lb
-from pbbench.context import RunContext
+from pbbench.context import STORE_NAMES, STORE_READERS, RunContext
 from pbbench.tables.closed_loop import closed_loop
 from pbbench.tables.drift import DRIFT_DESCRIPTIONS, DRIFT_TABLES
 from pbbench.tables.minislope import fig_decision, fig_persistence, fig_rollout, table1, table2, table3, table6
@@ -58,3 +60,15 @@ DESCRIPTIONS = {
 }
 """One line per name for `pbbench run --list`."""
 assert set(DESCRIPTIONS) == set(NAMES), sorted(set(NAMES) ^ set(DESCRIPTIONS))
+
+
+def stores_read(name: str) -> tuple[str, ...]:
+    """The stores ``name`` reads as its `pbbench run --list` line names them: the store names
+    (``STORE_NAMES``) among the words of the line's last parenthesis, e.g. "(Table 4; mpm)"."""
+    words = set(re.findall(r"[\w-]+", DESCRIPTIONS[name].rpartition("(")[2]))
+    return tuple(s for s in STORE_NAMES if s in words)
+
+
+READERS = {store: tuple(n for n in NAMES if store in stores_read(n)) for store in STORE_NAMES}
+"""Store name -> the names whose `--list` line names it, in `--list` order."""
+STORE_READERS.update(READERS)

@@ -12,7 +12,9 @@ import torch
 from conftest import HIDDEN, make_record
 
 from pbbench import runner
+from pbbench.context import RunContext
 from pbbench.data import to_torch
+from pbbench.errors import RunError
 from pbbench.protocols import mpm
 from pbbench.train.mpm import CONDITIONS, K, train_fold
 from pbdata.dataset import TransitionView
@@ -80,6 +82,11 @@ def test_missing_mpm_store_is_a_one_line_error(tmp_path):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "no MPM store" in lines[0] and "pbdata generate mpm" in lines[0]
+    readers = "table4, table7, table8, table9 and transfer"  # every name whose `--list` line names mpm
+    assert f"({readers} reads it)" in lines[0]
+    with pytest.raises(RunError) as e:  # no --mpm-store: the default path, likewise
+        RunContext(root=tmp_path, progress=False).mpm_store()
+    assert len(str(e.value).splitlines()) == 1 and f"no MPM store ({readers} read it)" in str(e.value)
 
 
 def _pbbench(*args, runs):
