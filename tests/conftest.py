@@ -1,10 +1,11 @@
-"""Shared test helpers: random but schema-valid episodes."""
+"""Shared test helpers: random but schema-valid episodes, and the small stores several test files build from them."""
 
 from __future__ import annotations
 
 import contextlib
 import math
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -89,3 +90,55 @@ def action_row(travel=2.0, depth=0.6, speed=1.25, curl=30.0, heading=0.0):
     import torch
 
     return torch.tensor([[math.sin(heading), math.cos(heading), travel, depth, speed, curl, 10.0, 10.0]])
+
+
+MPM_GROUPS = (1400, 1625, 1850)
+"""Material groups of ``mpm_store``."""
+SCAN_DATES = ("2024-06-03", "2024-06-03", "2024-06-04", "2024-06-04", "2024-06-04", "2024-06-05")
+"""Acquisition dates (``collection``) of the six segments of ``dated_segments_store``."""
+
+
+def mpm_episode(rng: np.random.Generator, episode_id: int, group: int, source: str, collection: str,
+                n: int = 6) -> Episode:
+    """A segment of ``n`` scoops of material ``group`` (scene seed = episode id), every outcome scaled by
+    group / 1400: the response depends on the material, as in an MPM collection."""
+    recs = []
+    for t in range(1, n + 1):
+        r = make_record(rng, episode_id, t, source=source, scene_seed=episode_id, material_group=group)
+        r.values["outcome"] = r.values["outcome"] * np.float32(group / 1400)
+        recs.append(Record({**r.values, "collection": collection}, r.hidden))
+    return Episode(recs)
+
+
+def mpm_store(path: Path, planned_units: int | None = None, units_done: int | None = None) -> Path:
+    """The MPM tables' test store at ``path``: per group of ``MPM_GROUPS`` a 10 m segment (source
+    "mpm-10m-a", collection "initial") and a 15 m one ("mpm-15m", "added"), six scoops each, 36
+    records (generator "mpm/test"); ``planned_units`` / ``units_done`` make it a partial collection."""
+    rng = np.random.default_rng(0)
+    eps = [mpm_episode(rng, 2 * k + j, g, src, wave) for k, g in enumerate(MPM_GROUPS)
+           for j, (src, wave) in enumerate((("mpm-10m-a", "initial"), ("mpm-15m", "added")))]
+    with Store.create(path, generator="mpm/test", config={"scale": "test"}, hidden_fields=HIDDEN,
+                      planned_units=planned_units) as s:
+        s.append(eps, units_done=units_done)
+    return path
+
+
+@pytest.fixture(scope="module")
+def mpm_path(tmp_path_factory) -> Path:
+    """``mpm_store`` written once per test module."""
+    return mpm_store(tmp_path_factory.mktemp("mpm") / "mpm.zarr")
+
+
+def dated_segments_store(path: Path) -> Path:
+    """Six segments of 4, 2, 5, 3, 4 and 2 scoops (scene seed = episode id) on the three acquisition
+    dates of ``SCAN_DATES`` (generator "test"): table5's data before they are rendered as scans."""
+    rng = np.random.default_rng(3)
+    eps = []
+    for e, (n, date) in enumerate(zip((4, 2, 5, 3, 4, 2), SCAN_DATES)):
+        ep = make_episode(rng, e, n, scene_seed=e)
+        for r in ep.records:
+            r.values["collection"] = date
+        eps.append(ep)
+    with Store.create(path, generator="test", config={}, hidden_fields=HIDDEN) as s:
+        s.append(eps)
+    return path

@@ -6,17 +6,13 @@ import csv
 
 import numpy as np
 import pytest
-from conftest import HIDDEN, make_episode, make_record
+from conftest import MPM_GROUPS, dated_segments_store, mpm_store
 
 from pbbench import predictions as pr
 from pbbench import runner, score
 from pbbench.context import RunContext
 from pbbench.errors import DataError, RunError
-from pbdata.schema import Episode, Record
 from pbdata.store import Store
-
-MPM_GROUPS = (1400, 1625, 1850)
-SCAN_DATES = ("2024-06-03", "2024-06-03", "2024-06-04", "2024-06-04", "2024-06-04", "2024-06-05")
 
 
 def _table(md):
@@ -63,27 +59,13 @@ def test_table6_arm_predictions_reproduce_its_row(minislope_runs, arm, label):
         assert per[metric] == pytest.approx(r["table"][(label, metric)], abs=1e-6), metric
 
 
-def _mpm_episode(rng, eid, group, source, collection, n=6):
-    recs = []
-    for t in range(1, n + 1):
-        r = make_record(rng, eid, t, source=source, scene_seed=eid, material_group=group)
-        r.values["outcome"] = r.values["outcome"] * np.float32(group / 1400)  # the response depends on the material
-        recs.append(Record({**r.values, "collection": collection}, r.hidden))
-    return Episode(recs)
-
-
 @pytest.fixture(scope="module")
 def mpm_run(tmp_path_factory, monkeypatch_module):
-    """test_mpm_tables.py's store (three materials, a 10 m and a 15 m segment each; ~13 s of CPU to
+    """conftest.py's ``mpm_store`` (three materials, a 10 m and a 15 m segment each; ~13 s of CPU to
     train the folds), table4, 7, 8, 9 run on it, table4's targets and the Local and Recent three
     predictions, exported from the folds' checkpoints (training is stubbed to fail while exporting)."""
-    rng = np.random.default_rng(0)
     base = tmp_path_factory.mktemp("mpm-score")
-    path = base / "mpm.zarr"
-    eps = [_mpm_episode(rng, 2 * k + j, g, src, wave) for k, g in enumerate(MPM_GROUPS)
-           for j, (src, wave) in enumerate((("mpm-10m-a", "initial"), ("mpm-15m", "added")))]
-    with Store.create(path, generator="mpm/test", config={"scale": "test"}, hidden_fields=HIDDEN) as s:
-        s.append(eps)
+    path = mpm_store(base / "mpm.zarr")
     root = base / "runs"
     tables = {t: _table(runner.run(t, scale="smoke", progress=False, root=root, stores={"mpm": path})[0])
               for t in ("table4", "table7", "table8", "table9")}
@@ -150,15 +132,7 @@ def real_run(tmp_path_factory):
     from pbdata import cli as pbdata_cli
 
     base = tmp_path_factory.mktemp("real-score")
-    rng = np.random.default_rng(3)
-    eps = []
-    for e, (n, date) in enumerate(zip((4, 2, 5, 3, 4, 2), SCAN_DATES)):
-        ep = make_episode(rng, e, n, scene_seed=e)
-        for r in ep.records:
-            r.values["collection"] = date
-        eps.append(ep)
-    with Store.create(base / "s.zarr", generator="test", config={}, hidden_fields=HIDDEN) as s:
-        s.append(eps)
+    dated_segments_store(base / "s.zarr")
     scans, data = base / "scans", base / "real.zarr"
     assert pbdata_cli.main(["render-scans", str(base / "s.zarr"), "--out", str(scans), "--angular-step-deg", "1.0",
                             "--no-progress"]) == 0

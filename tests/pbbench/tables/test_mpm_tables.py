@@ -9,7 +9,7 @@ import csv
 import numpy as np
 import pytest
 import torch
-from conftest import HIDDEN, make_record
+from conftest import HIDDEN, MPM_GROUPS, mpm_episode, mpm_store
 
 from pbbench import runner
 from pbbench.context import RunContext
@@ -21,31 +21,6 @@ from pbdata.dataset import TransitionView
 from pbdata.errors import StoreError
 from pbdata.schema import Episode, Record
 from pbdata.store import Store
-
-GROUPS = (1400, 1625, 1850)
-
-
-def _episode(rng, eid, group, source, collection, n=6):
-    recs = []
-    for t in range(1, n + 1):
-        r = make_record(rng, eid, t, source=source, scene_seed=eid, material_group=group)
-        r.values["outcome"] = r.values["outcome"] * np.float32(group / 1400)  # the response depends on the material
-        recs.append(Record({**r.values, "collection": collection}, r.hidden))
-    return Episode(recs)
-
-
-@pytest.fixture(scope="module")
-def mpm_path(tmp_path_factory):
-    rng = np.random.default_rng(0)
-    path = tmp_path_factory.mktemp("mpm") / "mpm.zarr"
-    eps, eid = [], 0
-    for g in GROUPS:
-        for source, wave in (("mpm-10m-a", "initial"), ("mpm-15m", "added")):
-            eps.append(_episode(rng, eid, g, source, wave))
-            eid += 1
-    with Store.create(path, generator="mpm/test", config={"scale": "test"}, hidden_fields=HIDDEN) as s:
-        s.append(eps)
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -60,7 +35,7 @@ def test_mpm_tables_end_to_end(mpm_path, root, name):
     conditions = {"table9": ("Local", "In-view history", "Recent three")}.get(
         name, ("Local", "Fixed first three", "Recent three"))
     if name == "table7":
-        conditions = tuple(f"{g} {c}" for g in GROUPS for c in CONDITIONS) + ("Local - Recent three",)
+        conditions = tuple(f"{g} {c}" for g in MPM_GROUPS for c in CONDITIONS) + ("Local - Recent three",)
     for c in conditions:
         for m in ("height_mm", "V_l", "F_kn"):
             assert np.isfinite(float(rows[(c, m)]["ours"])), (c, m)
@@ -103,7 +78,7 @@ def test_a_store_of_another_generator_is_refused(tmp_path):
     rng = np.random.default_rng(0)
     path = tmp_path / "rollout.zarr"
     with Store.create(path, generator="minislope/rollout", config={}, hidden_fields=HIDDEN) as s:
-        s.append([_episode(rng, 0, 1400, "mpm-10m-a", "initial")])
+        s.append([mpm_episode(rng, 0, 1400, "mpm-10m-a", "initial")])
     runs = tmp_path / "runs"
     for name in ("table4", "table7", "table8", "table9"):
         r = _pbbench("run", name, "--mpm-store", str(path), "--no-progress", runs=runs)
@@ -123,16 +98,10 @@ def test_a_partial_mpm_store_is_scored_under_runs_never_in_leaderboards(tmp_path
     from pbbench import leaderboard as lb
     from pbbench.tables import mpm as mpm_tables
 
-    rng = np.random.default_rng(0)
-    path = tmp_path / "partial.zarr"
-    eps = [_episode(rng, 2 * k + j, g, src, wave) for k, g in enumerate(GROUPS)
-           for j, (src, wave) in enumerate((("mpm-10m-a", "initial"), ("mpm-15m", "added")))]
-    with Store.create(path, generator="mpm/test", config={"scale": "test"}, hidden_fields=HIDDEN,
-                      planned_units=8) as s:
-        s.append(eps, units_done=6)
+    path = mpm_store(tmp_path / "partial.zarr", planned_units=8, units_done=6)
     errors = pd.DataFrame([{"condition": c, "material_group": g, "source": "mpm-10m-a", "scenario": "sequential",
                             "scene_seed": 0, "collection": "initial", "height_mm": 1.0, "V_l": 2.0, "F_kn": 3.0}
-                           for c in CONDITIONS for g in GROUPS])
+                           for c in CONDITIONS for g in MPM_GROUPS])
     monkeypatch.setattr(mpm_tables, "fold_errors", lambda ctx: {0: errors})
     monkeypatch.setattr(lb, "LEADERBOARDS", tmp_path / "leaderboards")
     monkeypatch.setattr(lb, "RUNS", tmp_path / "runs")

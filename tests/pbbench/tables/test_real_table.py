@@ -7,29 +7,18 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import HIDDEN, make_episode
+from conftest import dated_segments_store
 
 from pbbench.data import to_torch
 from pbbench.protocols import real
 from pbdata.dataset import TransitionView
 from pbdata.store import Store
 
-DATES = ("2024-06-03", "2024-06-03", "2024-06-04", "2024-06-04", "2024-06-04", "2024-06-05")
-
 
 @pytest.fixture
 def store(tmp_path):
-    """Six segments of 2-5 scoops on three acquisition dates."""
-    rng = np.random.default_rng(3)
-    eps = []
-    for e, (n, date) in enumerate(zip((4, 2, 5, 3, 4, 2), DATES)):
-        ep = make_episode(rng, e, n, scene_seed=e)
-        for r in ep.records:
-            r.values["collection"] = date
-        eps.append(ep)
-    with Store.create(tmp_path / "s.zarr", generator="test", config={}, hidden_fields=HIDDEN) as s:
-        s.append(eps)
-    return Store.open(tmp_path / "s.zarr")
+    """Six segments of 2-5 scoops on three acquisition dates (``dated_segments_store``)."""
+    return Store.open(dated_segments_store(tmp_path / "s.zarr"))
 
 
 def test_interface_hides_the_actions_and_lays_history_over_the_current_crop(store):

@@ -1,5 +1,5 @@
-"""The transfer study end to end at smoke scale on test_mpm_tables.py's MPM store (three materials, a
-10 m and a 15 m six-scoop segment each): its rows, MPM alone at fraction 1.0 against table4 (in the
+"""The transfer study end to end at smoke scale on conftest.py's MPM store (``mpm_store``: three materials,
+a 10 m and a 15 m six-scoop segment each): its rows, MPM alone at fraction 1.0 against table4 (in the
 same root; run apart, slow), nested subsets, determinism by seed, the pretrained start, and one-line
 errors on bad input."""
 
@@ -11,8 +11,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
-from conftest import HIDDEN
-from test_mpm_tables import GROUPS, _episode, mpm_path  # noqa: F401  (mpm_path: the shared store fixture)
+from conftest import MPM_GROUPS, mpm_store
 
 from pbbench import leaderboard as lb
 from pbbench import runner
@@ -36,7 +35,7 @@ def _csv(md):
 
 
 @pytest.fixture(scope="module")
-def study(mpm_path, tmp_path_factory):  # noqa: F811
+def study(mpm_path, tmp_path_factory):
     """`pbbench run transfer` at smoke scale at SMOKE_FRACTIONS, in the session's shared root (its
     table1 Local checkpoint is reused when test_runner.py trained it in this process)."""
     root = tmp_path_factory.getbasetemp() / "bench"
@@ -73,7 +72,7 @@ def test_transfer_rows_cover_every_arm_condition_and_fraction(study):
     assert "PARTIAL" not in md.read_text()
 
 
-def test_mpm_alone_at_fraction_one_is_table4(study, mpm_path):  # noqa: F811
+def test_mpm_alone_at_fraction_one_is_table4(study, mpm_path):
     """table4 in the same root reads the folds the study trained: its rows are the MPM-alone fraction 1.0
     rows exactly (test_mpm_alone_at_fraction_one_equals_table4_run_apart trains table4 apart, slow)."""
     md, rows = study
@@ -86,7 +85,7 @@ def test_mpm_alone_at_fraction_one_is_table4(study, mpm_path):  # noqa: F811
 
 
 @pytest.mark.slow
-def test_mpm_alone_at_fraction_one_equals_table4_run_apart(study, mpm_path, tmp_path):  # noqa: F811
+def test_mpm_alone_at_fraction_one_equals_table4_run_apart(study, mpm_path, tmp_path):
     """table4 trained from nothing in another root gives the MPM-alone fraction 1.0 rows exactly
     (about 15 s of CPU)."""
     _, rows = study
@@ -113,7 +112,7 @@ def test_subsets_are_nested_seeded_and_whole_at_one():
     assert len(tr.nested_subset(records, 0.001, 0, 1400)) == 1
 
 
-def test_fine_tuning_is_deterministic_by_seed(mpm_path, tmp_path_factory):  # noqa: F811
+def test_fine_tuning_is_deterministic_by_seed(mpm_path, tmp_path_factory):
     """One fold at fraction 0.25 fine-tuned twice per seed: the same errors bit for bit for one seed,
     other errors for another; the pretrained model itself is left unchanged."""
     ctx = RunContext(root=tmp_path_factory.getbasetemp() / "bench", progress=False, store_paths={"mpm": mpm_path})
@@ -173,16 +172,10 @@ def test_a_missing_mpm_store_is_a_one_line_error(tmp_path, capsys):
 def test_a_partial_mpm_store_is_marked_and_kept_out_of_leaderboards(tmp_path, monkeypatch):
     """On a partial collection at paper scale the table goes under runs/paper/ marked PARTIAL, never to
     leaderboards/ (the fold work stubbed: no training, no MiniSlope data)."""
-    rng = np.random.default_rng(0)
-    path = tmp_path / "partial.zarr"
-    eps = [_episode(rng, 2 * k + j, g, src, wave) for k, g in enumerate(GROUPS)
-           for j, (src, wave) in enumerate((("mpm-10m-a", "initial"), ("mpm-15m", "added")))]
-    with Store.create(path, generator="mpm/test", config={"scale": "test"}, hidden_fields=HIDDEN,
-                      planned_units=8) as s:
-        s.append(eps, units_done=6)
+    path = mpm_store(tmp_path / "partial.zarr", planned_units=8, units_done=6)
     frame = pd.DataFrame([{"condition": c, "material_group": g, "source": "mpm-10m-a", "scenario": "sequential",
                            "scene_seed": 0, "collection": "initial", "height_mm": 1.0, "V_l": 2.0, "F_kn": 3.0}
-                          for c in CONDITIONS for g in GROUPS])
+                          for c in CONDITIONS for g in MPM_GROUPS])
 
     def stub(ctx, fractions):
         errors = {(a, f): {0: frame} for a in tr.ARMS for f in fractions}
@@ -212,7 +205,7 @@ def test_table1_checkpoint_and_local_only_pretraining_agree(tmp_path):
 
 
 @pytest.mark.slow
-def test_transfer_at_the_registered_fractions(mpm_path, tmp_path):  # noqa: F811
+def test_transfer_at_the_registered_fractions(mpm_path, tmp_path):
     (md,) = runner.run("transfer", scale="smoke", progress=False, root=tmp_path, stores={"mpm": mpm_path})
     rows = _csv(md)
     for f in tr.FRACTIONS:
