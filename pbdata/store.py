@@ -33,6 +33,18 @@ as zarr's guidance on sharding requires, because a partial shard write rewrites 
 The content hash is sha256 over the schema version and the per-episode digests, so it covers
 all data (not timestamps or config) and is independent of how episodes were batched.
 
+Chunk cache. Record-number reads (``read(name, [r0, r1, ...])``, what a shuffled training batch
+asks for) go through a per-Store LRU of decoded chunks along the record axis (``ChunkCache``): zarr
+costs a fixed ~7-25 ms per read call whatever its size (measured on a 2-core CPU, mostly its I/O
+thread), so a batch served from decoded chunks costs numpy indexing only. A chunk is read whole and
+kept on its second request (a streaming pass such as ``pbdata select`` asks for each chunk once and
+so leaves the cache empty, keeping its memory at a few chunks); the cache holds at most
+``chunk_cache_bytes`` (``Store.open`` keyword; default ``PBDATA_CHUNK_CACHE_MIB`` MiB from the
+environment, else 256 MiB; 0 turns it off). Committed records never change (appends only grow the
+arrays past them), so a chunk is keyed by its array, its index and how many of its records were
+committed when it was read: a writer's growing last chunk is read again once more records are
+committed. Slices are read straight from zarr.
+
 Sources. ``Store.open`` reads a directory, a ``.zip`` of one (zarr's ZipStore; ``zip_store``
 writes one) or an fsspec URL (``memory://``, ``file://``, ``s3://`` ... through zarr's
 FsspecStore); zips and URLs are read-only, and every presence check is a store-level key check so
@@ -48,8 +60,10 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import uuid
 import zipfile
+from collections import OrderedDict
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -81,6 +95,89 @@ RECORD_CHUNK = 64
 RECORD_SHARD = 1024
 _LOCK = ".writer.lock"
 _MODES = ("create", "resume", "overwrite")
+CHUNK_CACHE_ENV = "PBDATA_CHUNK_CACHE_MIB"
+CHUNK_CACHE_DEFAULT_MIB = 256  # every read field of a paper-scale panel (~10 MB) many times over
+
+
+def chunk_cache_budget(chunk_cache_bytes: int | None = None) -> int:
+    """The chunk cache's byte budget: ``chunk_cache_bytes`` when given, else ``PBDATA_CHUNK_CACHE_MIB``
+    MiB from the environment, else 256 MiB; 0 turns the cache off."""
+    if chunk_cache_bytes is not None:
+        if isinstance(chunk_cache_bytes, bool) or not isinstance(chunk_cache_bytes, (int, np.integer)) or (
+                chunk_cache_bytes < 0):
+            raise StoreError(f"chunk_cache_bytes must be an integer >= 0 (0 turns the chunk cache off), "
+                             f"got {chunk_cache_bytes!r}")
+        return int(chunk_cache_bytes)
+    raw = os.environ.get(CHUNK_CACHE_ENV)
+    if raw is None or not raw.strip():
+        return CHUNK_CACHE_DEFAULT_MIB << 20
+    try:
+        mib = float(raw)
+    except ValueError:
+        mib = -1.0
+    if not mib >= 0 or mib == float("inf"):
+        raise StoreError(f"{CHUNK_CACHE_ENV}={raw!r}: expected a number of MiB >= 0 (0 turns the chunk cache off); "
+                         "fix or unset it")
+    return int(mib * (1 << 20))
+
+
+def _held_bytes(a: np.ndarray) -> int:
+    """Bytes an array holds, text included (an object array's nbytes counts only its pointers)."""
+    if a.dtype == object:
+        return a.nbytes + sum(sys.getsizeof(v) for v in a.ravel())
+    return a.nbytes
+
+
+class ChunkCache:
+    """Decoded chunks along the record axis, least recently used out first, within ``max_bytes``.
+
+    Keys are (array key, chunk index, committed stop); values are (stop - start, ...) arrays. A
+    chunk is admitted on its second request (``seen`` remembers keys asked for once), so a single
+    pass over a store leaves the cache empty. ``nbytes`` is what the cached chunks hold."""
+
+    _SEEN_KEYS = 1 << 16  # keys only: a few MB at most
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes = int(max_bytes)
+        self.nbytes = 0
+        self._chunks: OrderedDict[tuple, tuple[np.ndarray, int]] = OrderedDict()  # key -> (chunk, bytes)
+        self._seen: OrderedDict[tuple, None] = OrderedDict()
+
+    def __len__(self) -> int:
+        return len(self._chunks)
+
+    def get(self, key: tuple) -> np.ndarray | None:
+        hit = self._chunks.get(key)
+        if hit is None:
+            return None
+        self._chunks.move_to_end(key)
+        return hit[0]
+
+    def seen(self, key: tuple) -> bool:
+        """True when ``key`` was asked for before (it should now be read whole and kept); else
+        remember it and return False."""
+        if key in self._seen:
+            return True
+        self._seen[key] = None
+        if len(self._seen) > self._SEEN_KEYS:
+            self._seen.popitem(last=False)
+        return False
+
+    def put(self, key: tuple, a: np.ndarray) -> None:
+        size = _held_bytes(a)
+        if size > self.max_bytes or key in self._chunks:
+            return
+        while self.nbytes + size > self.max_bytes:
+            _, (_, old) = self._chunks.popitem(last=False)
+            self.nbytes -= old
+        self._chunks[key] = (a, size)
+        self._seen.pop(key, None)
+        self.nbytes += size
+
+    def clear(self) -> None:
+        self._chunks.clear()
+        self._seen.clear()
+        self.nbytes = 0
 
 
 def code_version() -> str:
@@ -300,7 +397,8 @@ def _check_writable(path: Path) -> None:
 class Store:
     """A transition store. ``Store.open`` reads; ``Store.create`` returns a writer."""
 
-    def __init__(self, path: Path | str, group: zarr.Group, meta: dict, writable: bool, lock=None, zstore=None):
+    def __init__(self, path: Path | str, group: zarr.Group, meta: dict, writable: bool, lock=None, zstore=None,
+                 chunk_cache_bytes: int | None = None):
         self.path = path  # a Path for directories and zips, the URL string for fsspec stores
         self._zstore = zstore if zstore is not None else group.store
         self._group = group
@@ -309,21 +407,26 @@ class Store:
         self._lock = lock
         self._arrays: dict[str, zarr.Array] = {}
         self._env: dict | None = None  # this writer's environment.describe(), read once
+        budget = chunk_cache_budget(chunk_cache_bytes)
+        self.chunk_cache: ChunkCache | None = ChunkCache(budget) if budget > 0 else None
 
     # ------------------------------------------------------------------ opening
     @classmethod
-    def open(cls, path: str | os.PathLike) -> Store:
+    def open(cls, path: str | os.PathLike, *, chunk_cache_bytes: int | None = None) -> Store:
         """Open a committed store read-only; raise StoreError naming what is wrong.
 
         path: a store directory, a ``.zip`` of one, or an fsspec URL (``memory://s.zarr``,
-        ``file:///data/s.zarr``, ``s3://bucket/s.zarr`` with s3fs installed)."""
+        ``file:///data/s.zarr``, ``s3://bucket/s.zarr`` with s3fs installed).
+        chunk_cache_bytes: budget of the decoded-chunk cache of record-number reads (module
+        docstring; default ``PBDATA_CHUNK_CACHE_MIB`` MiB, else 256 MiB; 0 turns it off)."""
+        budget = chunk_cache_budget(chunk_cache_bytes)
         path, group = cls._open_group(path)
         meta = dict(group.attrs.get("pilebelief") or {})
         version = meta.get("schema_version")
         if version != SCHEMA_VERSION:
             raise StoreError(f"{path}: schema version {version}, this pbdata reads {SCHEMA_VERSION}; "
                              + _version_fix(path, version))
-        store = cls(path, group, meta, writable=False)
+        store = cls(path, group, meta, writable=False, chunk_cache_bytes=budget)
         store._check_structure()
         return store
 
@@ -538,6 +641,8 @@ class Store:
         return keys + ["episodes/start", "episodes/digest"]
 
     def close(self) -> None:
+        if self.chunk_cache is not None:
+            self.chunk_cache.clear()
         if self._lock is not None:
             self._lock.release()
             self._lock = None
@@ -762,12 +867,16 @@ class Store:
         try:
             if isinstance(sel, slice):
                 start, stop, step = sel.indices(n)
-                return _plain(a[start:stop:step])
+                if step > 0:
+                    return _plain(a[start:stop:step])
+                sel = np.arange(start, stop, step)  # zarr slices step forward only
             idx = np.asarray(sel, dtype=np.int64)
             if idx.size and (idx.min() < 0 or idx.max() >= n):
                 raise StoreError(f"{self.path}: record numbers must be in [0, {n}), got {idx.min()}..{idx.max()}")
             if idx.size == 0:
                 return _plain(a[0:0])
+            if self.chunk_cache is not None:
+                return self._read_cached(key, a, idx, n)
             return _plain(a.get_orthogonal_selection((idx,) + (slice(None),) * (a.ndim - 1)))
         except StoreError:
             raise
@@ -776,6 +885,59 @@ class Store:
                 f"{self.path}: array '{key}' could not be decoded ({type(e).__name__}: {e}); "
                 "a chunk is truncated or corrupt, regenerate the store"
             ) from e
+
+    def _read_cached(self, key: str, a: zarr.Array, idx: np.ndarray, n: int) -> np.ndarray:
+        """``a``'s records ``idx`` (all in [0, n)) as ``get_orthogonal_selection`` returns them, from
+        the chunk cache where it holds them and else with one zarr read: whole chunks for those asked
+        for before (then kept), only the asked-for records of the others."""
+        cache, size = self.chunk_cache, int(a.chunks[0])
+        cids = idx // size
+        order = np.argsort(cids, kind="stable")
+        uniq, first = np.unique(cids[order], return_index=True)
+        bounds = np.append(first, len(idx))
+        row_bytes = a.dtype.itemsize * int(np.prod(a.shape[1:], dtype=np.int64))
+        have: dict[int, np.ndarray] = {}  # chunk -> its decoded records from its start
+        whole: list[tuple[int, tuple]] = []  # (chunk, cache key) to read whole and keep
+        wanted: dict[int, np.ndarray] = {}  # chunk -> the sorted records to read of it, uncached
+        room = cache.max_bytes
+        for j, c in enumerate(uniq.tolist()):
+            ck = (key, c, min((c + 1) * size, n))
+            hit = cache.get(ck)
+            if hit is not None:
+                have[c] = hit
+            elif cache.seen(ck) and (ck[2] - c * size) * row_bytes <= room:
+                whole.append((c, ck))
+                room -= (ck[2] - c * size) * row_bytes
+            else:
+                wanted[c] = np.unique(idx[order[bounds[j]:bounds[j + 1]]])
+        parts = [np.arange(c * size, ck[2]) for c, ck in whole] + list(wanted.values())
+        picked: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # chunk -> (records, values), uncached
+        if parts:
+            rows = np.sort(np.concatenate(parts))  # disjoint chunks: unique already
+            if rows[-1] - rows[0] + 1 == len(rows):
+                block = _plain(a[int(rows[0]):int(rows[-1]) + 1])
+            else:
+                block = _plain(a.get_orthogonal_selection((rows,) + (slice(None),) * (a.ndim - 1)))
+            for c, ck in whole:
+                lo = int(np.searchsorted(rows, c * size))
+                chunk = block[lo:lo + ck[2] - c * size]
+                if len(chunk) < len(block):  # a copy: a kept chunk must not pin the whole block
+                    chunk = chunk.copy()
+                cache.put(ck, chunk)
+                have[c] = chunk
+            for c, r in wanted.items():
+                lo = int(np.searchsorted(rows, r[0]))
+                picked[c] = (r, block[lo:lo + len(r)])
+        sample = next(iter(have.values())) if have else next(iter(picked.values()))[1]
+        out = np.empty((len(idx), *sample.shape[1:]), dtype=sample.dtype)
+        for j, c in enumerate(uniq.tolist()):
+            pos = order[bounds[j]:bounds[j + 1]]
+            if c in have:
+                out[pos] = have[c][idx[pos] - c * size]
+            else:
+                r, values = picked[c]
+                out[pos] = values[np.searchsorted(r, idx[pos])]
+        return out
 
     def index(self) -> pd.DataFrame:
         """Scalar fields and outcome components of all committed records, one row each."""

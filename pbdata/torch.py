@@ -20,14 +20,17 @@ notices the new process id and reopens it too, so no zarr object crosses a proce
 must have the content hash seen when the dataset was made, else the worker stops with a
 StoreError instead of mixing two versions of the data.
 
-Speed. ``__getitems__`` reads a whole batch with one ``TransitionView.batch`` call (one zarr
-read per field), which the DataLoader uses with automatic batching; ``__getitem__`` reads one
-record. A zarr read costs a fixed overhead per field and chunk (measured ~25 ms per field for a
-random 64-record batch of a 256-record store on a loaded 2-core CPU, almost all of it inside zarr),
-so ``in_memory=True`` reads each needed field whole once per process and serves batches from
-memory: the same bytes, for stores whose read fields fit in RAM once per worker (about 8 kB a
-record: a paper-scale panel takes ~10 MB, 100 k records ~0.8 GB). ``measure`` times the loader in
-samples/s.
+Speed. ``__getitems__`` reads a whole batch with one ``TransitionView.batch`` call (one
+``Store.read`` per field), which the DataLoader uses with automatic batching; ``__getitem__`` reads
+one record. A zarr read costs a fixed overhead per call (measured 7-25 ms per field for a random
+64-record batch of a 256-record store on a 2-core CPU, almost all of it inside zarr), which the
+store's decoded-chunk cache removes (``pbdata.store`` module docstring: Chunk cache): from the
+second batch that touches a chunk, a field read is numpy indexing of cached chunks (0.1 ms). Each
+process has its own cache (a worker reopens the store with the budget of the store the dataset was
+made from), so the budget counts once per worker. ``in_memory=True`` instead reads each needed
+field whole once per process and serves batches from memory: the same bytes, for stores whose read
+fields fit in RAM once per worker (about 8 kB a record: a paper-scale panel takes ~10 MB, 100 k
+records ~0.8 GB). ``measure`` times the loader in samples/s.
 """
 
 from __future__ import annotations
@@ -80,6 +83,8 @@ class TransitionDataset(Dataset):
         opened = store if isinstance(store, Store) else Store.open(store)
         self.path = Path(opened.path)
         self.content_hash = opened.content_hash
+        # Workers reopen the store with this process's chunk-cache budget (0: off).
+        self._cache_bytes = opened.chunk_cache.max_bytes if opened.chunk_cache is not None else 0
         self.window, self.k, self.in_memory = window, int(k), bool(in_memory)
         view = TransitionView(opened, records=records, window=window, k=self.k)
         # The view without its store: what a worker needs besides a store it opens itself.
@@ -99,7 +104,7 @@ class TransitionDataset(Dataset):
     def view(self) -> TransitionView:
         """This process's TransitionView, reopening the store in a new (worker) process."""
         if self._view is None or self._pid != os.getpid():
-            store = Store.open(self.path)
+            store = Store.open(self.path, chunk_cache_bytes=self._cache_bytes)
             if store.content_hash != self.content_hash:
                 raise StoreError(
                     f"{self.path}: content hash {store.content_hash[:16]} differs from "
