@@ -159,3 +159,21 @@ def test_dataset_workers_reopen_with_the_same_budget(path):
     assert off.view.store.chunk_cache is None
     for key, t in off.batch([0, 3, 3]).items():
         assert t.dtype == b[key].dtype and t.numpy().tobytes() == b[key].numpy().tobytes()
+
+
+def test_worker_batches_travel_as_one_shared_block(path):
+    """In a worker, ``collate`` copies the batch into one shared-memory block (each key a view of
+    it) with the bytes, dtypes and shapes of the batch read."""
+    pytest.importorskip("torch")
+    from pbdata.torch import TransitionDataset, _shared_batch
+
+    batch = TransitionDataset(path, window="all", k=3).batch([0, 5, 9, 2])
+    shared = _shared_batch(batch)
+    assert list(shared) == list(batch)
+    block = {t.untyped_storage().data_ptr() for t in shared.values()}
+    assert len(block) == 1 and all(t.is_shared() and t.is_contiguous() for t in shared.values())
+    for key, t in batch.items():
+        got = shared[key]
+        assert got.dtype == t.dtype and got.shape == t.shape
+        assert got.numpy().tobytes() == t.numpy().tobytes()
+        assert got.storage_offset() * got.element_size() % 64 == 0
