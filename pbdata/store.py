@@ -37,8 +37,8 @@ Chunk cache. Record-number reads (``read(name, [r0, r1, ...])``, what a shuffled
 asks for) go through a per-Store LRU of decoded chunks along the record axis (``ChunkCache``): zarr
 costs a fixed ~7-25 ms per read call whatever its size (measured on a 2-core CPU, mostly its I/O
 thread), so a batch served from decoded chunks costs numpy indexing only. A chunk is read whole and
-kept on its second request (a streaming pass such as ``pbdata select`` asks for each chunk once and
-so leaves the cache empty, keeping its memory at a few chunks); the cache holds at most
+kept once a read asks again for one of its records (a streaming pass such as ``pbdata select``
+asks for every record once and so keeps nothing: its memory stays at a few chunks); the cache holds at most
 ``chunk_cache_bytes`` (``Store.open`` keyword; default ``PBDATA_CHUNK_CACHE_MIB`` MiB from the
 environment, else 256 MiB; 0 turns it off). Committed records never change (appends only grow the
 arrays past them), so a chunk is keyed by its array, its index and how many of its records were
@@ -132,16 +132,17 @@ class ChunkCache:
     """Decoded chunks along the record axis, least recently used out first, within ``max_bytes``.
 
     Keys are (array key, chunk index, committed stop); values are (stop - start, ...) arrays. A
-    chunk is admitted on its second request (``seen`` remembers keys asked for once), so a single
-    pass over a store leaves the cache empty. ``nbytes`` is what the cached chunks hold."""
+    chunk is admitted when a read asks again for one of its records (``repeated`` remembers, per
+    chunk, which records were asked for), so a single pass over a store, which asks for every
+    record once, leaves the cache empty. ``nbytes`` is what the cached chunks hold."""
 
-    _SEEN_KEYS = 1 << 16  # keys only: a few MB at most
+    _SEEN_KEYS = 1 << 16  # chunks remembered, each as one int bit mask: a few MB at most
 
     def __init__(self, max_bytes: int):
         self.max_bytes = int(max_bytes)
         self.nbytes = 0
         self._chunks: OrderedDict[tuple, tuple[np.ndarray, int]] = OrderedDict()  # key -> (chunk, bytes)
-        self._seen: OrderedDict[tuple, None] = OrderedDict()
+        self._seen: OrderedDict[tuple, int] = OrderedDict()  # key -> bit mask of records asked for
 
     def __len__(self) -> int:
         return len(self._chunks)
@@ -153,12 +154,17 @@ class ChunkCache:
         self._chunks.move_to_end(key)
         return hit[0]
 
-    def seen(self, key: tuple) -> bool:
-        """True when ``key`` was asked for before (it should now be read whole and kept); else
-        remember it and return False."""
-        if key in self._seen:
+    def repeated(self, key: tuple, offsets: np.ndarray) -> bool:
+        """True when a record at ``offsets`` (within the chunk) was asked for before: the chunk should
+        now be read whole and kept. Else remember the offsets and return False."""
+        marks = np.zeros(int(offsets.max()) + 1, bool)
+        marks[offsets] = True
+        mask = int.from_bytes(np.packbits(marks, bitorder="little").tobytes(), "little")
+        old = self._seen.get(key, 0)
+        if old & mask:
             return True
-        self._seen[key] = None
+        self._seen[key] = old | mask
+        self._seen.move_to_end(key)
         if len(self._seen) > self._SEEN_KEYS:
             self._seen.popitem(last=False)
         return False
@@ -888,8 +894,8 @@ class Store:
 
     def _read_cached(self, key: str, a: zarr.Array, idx: np.ndarray, n: int) -> np.ndarray:
         """``a``'s records ``idx`` (all in [0, n)) as ``get_orthogonal_selection`` returns them, from
-        the chunk cache where it holds them and else with one zarr read: whole chunks for those asked
-        for before (then kept), only the asked-for records of the others."""
+        the chunk cache where it holds them and else with one zarr read: whole chunks where a record
+        is asked for again (then kept), only the asked-for records of the others."""
         cache, size = self.chunk_cache, int(a.chunks[0])
         cids = idx // size
         order = np.argsort(cids, kind="stable")
@@ -905,11 +911,13 @@ class Store:
             hit = cache.get(ck)
             if hit is not None:
                 have[c] = hit
-            elif cache.seen(ck) and (ck[2] - c * size) * row_bytes <= room:
+                continue
+            rows = np.unique(idx[order[bounds[j]:bounds[j + 1]]])
+            if cache.repeated(ck, rows - c * size) and (ck[2] - c * size) * row_bytes <= room:
                 whole.append((c, ck))
                 room -= (ck[2] - c * size) * row_bytes
             else:
-                wanted[c] = np.unique(idx[order[bounds[j]:bounds[j + 1]]])
+                wanted[c] = rows
         parts = [np.arange(c * size, ck[2]) for c, ck in whole] + list(wanted.values())
         picked: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # chunk -> (records, values), uncached
         if parts:

@@ -39,7 +39,6 @@ import copy
 import os
 import time
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -81,7 +80,7 @@ class TransitionDataset(Dataset):
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
             raise SchemaError(f"history budget k must be an integer >= 1, got {k!r}")
         opened = store if isinstance(store, Store) else Store.open(store)
-        self.path = Path(opened.path)
+        self.path = opened.path  # a Path, or the URL string of an fsspec store (Path would mangle "file://")
         self.content_hash = opened.content_hash
         # Workers reopen the store with this process's chunk-cache budget (0: off).
         self._cache_bytes = opened.chunk_cache.max_bytes if opened.chunk_cache is not None else 0

@@ -61,18 +61,20 @@ def test_cached_reads_equal_uncached_reads_for_every_field(path):
 
 
 def test_budget_bounds_the_held_bytes_and_lru_evicts(path):
-    """A budget of 2.5 crop chunks keeps the two most recently used; a single pass keeps none."""
+    """A single pass (every record once, in batches that split chunks) keeps nothing; a budget of
+    2.5 crop chunks keeps the two most recently used."""
     store = Store.open(path, chunk_cache_bytes=int(2.5 * CROP_CHUNK_BYTES))
     cache = store.chunk_cache
-    for c in range(N_RECORDS // RECORD_CHUNK):  # each chunk once: remembered, not kept
-        store.read("pre_height_m", [c * RECORD_CHUNK + 1])
+    for lo in range(0, N_RECORDS, 50):  # a streaming pass: chunks 0 and 1 asked for twice, no record again
+        store.read("pre_height_m", np.arange(lo, lo + 50)[::3])
+        store.read("pre_height_m", np.arange(lo, lo + 50)[1::3])
     assert len(cache) == 0 and cache.nbytes == 0
-    for c in (0, 1):  # the second request reads the chunk whole and keeps it
-        store.read("pre_height_m", [c * RECORD_CHUNK + 2])
+    for r in (3, 65):  # a record asked for again: its chunk (0, then 1) is read whole and kept
+        store.read("pre_height_m", [r])
     assert len(cache) == 2 and cache.nbytes == 2 * CROP_CHUNK_BYTES
     store.read("pre_height_m", [0])  # chunk 0 becomes the most recently used
     store.read("pre_valid", [3])
-    store.read("pre_valid", [4])  # a small chunk joins: 2 crop chunks + 64 * 825 bool bytes fit
+    store.read("pre_valid", [3, 4])  # a small chunk joins: 2 crop chunks + 64 * 825 bool bytes fit
     assert cache.nbytes == 2 * CROP_CHUNK_BYTES + RECORD_CHUNK * 33 * 25 <= cache.max_bytes
     big = [2 * RECORD_CHUNK + 1]
     store.read("pre_height_m", big)
@@ -177,3 +179,17 @@ def test_worker_batches_travel_as_one_shared_block(path):
         assert got.dtype == t.dtype and got.shape == t.shape
         assert got.numpy().tobytes() == t.numpy().tobytes()
         assert got.storage_offset() * got.element_size() % 64 == 0
+
+
+def test_dataset_over_a_url_store_reopens_it_by_its_url(path):
+    """A TransitionDataset made from a file:// URL keeps the URL, so a worker's copy reopens it."""
+    pytest.importorskip("torch")
+    from pbdata.torch import TransitionDataset
+
+    url = path.resolve().as_uri()  # file:///...
+    ds = TransitionDataset(url, window="recent", k=2)
+    worker = pickle.loads(pickle.dumps(ds))
+    assert worker.path == url
+    want = TransitionDataset(path, window="recent", k=2).batch([1, 4])
+    for key, t in worker.batch([1, 4]).items():
+        assert t.numpy().tobytes() == want[key].numpy().tobytes()
