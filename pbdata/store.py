@@ -61,6 +61,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import uuid
 import zipfile
 from collections import OrderedDict
@@ -134,7 +135,8 @@ class ChunkCache:
     Keys are (array key, chunk index, committed stop); values are (stop - start, ...) arrays. A
     chunk is admitted when a read asks again for one of its records (``repeated`` remembers, per
     chunk, which records were asked for), so a single pass over a store, which asks for every
-    record once, leaves the cache empty. ``nbytes`` is what the cached chunks hold."""
+    record once, leaves the cache empty. ``nbytes`` is what the cached chunks hold. Kept chunks are
+    read-only and never handed out (reads copy from them); a lock makes each call thread-safe."""
 
     _SEEN_KEYS = 1 << 16  # chunks remembered, each as one int bit mask: a few MB at most
 
@@ -143,16 +145,18 @@ class ChunkCache:
         self.nbytes = 0
         self._chunks: OrderedDict[tuple, tuple[np.ndarray, int]] = OrderedDict()  # key -> (chunk, bytes)
         self._seen: OrderedDict[tuple, int] = OrderedDict()  # key -> bit mask of records asked for
+        self._lock = threading.Lock()
 
     def __len__(self) -> int:
         return len(self._chunks)
 
     def get(self, key: tuple) -> np.ndarray | None:
-        hit = self._chunks.get(key)
-        if hit is None:
-            return None
-        self._chunks.move_to_end(key)
-        return hit[0]
+        with self._lock:
+            hit = self._chunks.get(key)
+            if hit is None:
+                return None
+            self._chunks.move_to_end(key)
+            return hit[0]
 
     def repeated(self, key: tuple, offsets: np.ndarray) -> bool:
         """True when a record at ``offsets`` (within the chunk) was asked for before: the chunk should
@@ -160,30 +164,34 @@ class ChunkCache:
         marks = np.zeros(int(offsets.max()) + 1, bool)
         marks[offsets] = True
         mask = int.from_bytes(np.packbits(marks, bitorder="little").tobytes(), "little")
-        old = self._seen.get(key, 0)
-        if old & mask:
-            return True
-        self._seen[key] = old | mask
-        self._seen.move_to_end(key)
-        if len(self._seen) > self._SEEN_KEYS:
-            self._seen.popitem(last=False)
-        return False
+        with self._lock:
+            old = self._seen.get(key, 0)
+            if old & mask:
+                return True
+            self._seen[key] = old | mask
+            self._seen.move_to_end(key)
+            if len(self._seen) > self._SEEN_KEYS:
+                self._seen.popitem(last=False)
+            return False
 
     def put(self, key: tuple, a: np.ndarray) -> None:
         size = _held_bytes(a)
-        if size > self.max_bytes or key in self._chunks:
-            return
-        while self.nbytes + size > self.max_bytes:
-            _, (_, old) = self._chunks.popitem(last=False)
-            self.nbytes -= old
-        self._chunks[key] = (a, size)
-        self._seen.pop(key, None)
-        self.nbytes += size
+        a.flags.writeable = False
+        with self._lock:
+            if size > self.max_bytes or key in self._chunks:
+                return
+            while self.nbytes + size > self.max_bytes:
+                _, (_, old) = self._chunks.popitem(last=False)
+                self.nbytes -= old
+            self._chunks[key] = (a, size)
+            self._seen.pop(key, None)
+            self.nbytes += size
 
     def clear(self) -> None:
-        self._chunks.clear()
-        self._seen.clear()
-        self.nbytes = 0
+        with self._lock:
+            self._chunks.clear()
+            self._seen.clear()
+            self.nbytes = 0
 
 
 def code_version() -> str:

@@ -51,6 +51,9 @@ def test_cached_reads_equal_uncached_reads_for_every_field(path):
             for name in cached.hidden_fields:
                 assert_same(cached.read_hidden(name, sel), plain.read_hidden(name, sel))
     assert len(cached.chunk_cache) == 3 * (len(cached.fields) + len(cached.hidden_fields))  # every chunk held
+    got = cached.read("outcome", [1, 2])
+    got[:] = 99.0  # a read is the caller's own array, never a cached chunk
+    assert_same(cached.read("outcome", [1, 2]), plain.read("outcome", [1, 2]))
     for bad in ([-1], [0, N_RECORDS]):
         with pytest.raises(StoreError) as with_cache:
             cached.read("outcome", bad)
