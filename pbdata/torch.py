@@ -24,8 +24,9 @@ Speed. ``__getitems__`` reads a whole batch with one ``TransitionView.batch`` ca
 ``Store.read`` per field), which the DataLoader uses with automatic batching; ``__getitem__`` reads
 one record. A zarr read costs a fixed overhead per call (measured 7-25 ms per field for a random
 64-record batch of a 256-record store on a 2-core CPU, almost all of it inside zarr), which the
-store's decoded-chunk cache removes (``pbdata.store`` module docstring: Chunk cache): from the
-second batch that touches a chunk, a field read is numpy indexing of cached chunks (0.1 ms). Each
+store's decoded-chunk cache removes (``pbdata.store`` module docstring: Chunk cache): once a batch
+asks again for a record of a chunk (histories and later epochs do), reading it is numpy indexing
+of cached chunks (0.1 ms a field). Each
 process has its own cache (a worker reopens the store with the budget of the store the dataset was
 made from), so the budget counts once per worker. ``in_memory=True`` instead reads each needed
 field whole once per process and serves batches from memory: the same bytes, for stores whose read
