@@ -20,14 +20,18 @@ notices the new process id and reopens it too, so no zarr object crosses a proce
 must have the content hash seen when the dataset was made, else the worker stops with a
 StoreError instead of mixing two versions of the data.
 
-Speed. ``__getitems__`` reads a whole batch with one ``TransitionView.batch`` call (one zarr
-read per field), which the DataLoader uses with automatic batching; ``__getitem__`` reads one
-record. A zarr read costs a fixed overhead per field and chunk (measured ~25 ms per field for a
-random 64-record batch of a 256-record store on a loaded 2-core CPU, almost all of it inside zarr),
-so ``in_memory=True`` reads each needed field whole once per process and serves batches from
-memory: the same bytes, for stores whose read fields fit in RAM once per worker (about 8 kB a
-record: a paper-scale panel takes ~10 MB, 100 k records ~0.8 GB). ``measure`` times the loader in
-samples/s.
+Speed. ``__getitems__`` reads a whole batch with one ``TransitionView.batch`` call (one
+``Store.read`` per field), which the DataLoader uses with automatic batching; ``__getitem__`` reads
+one record. A zarr read costs a fixed overhead per call (measured 7-25 ms per field for a random
+64-record batch of a 256-record store on a 2-core CPU, almost all of it inside zarr), which the
+store's decoded-chunk cache removes (``pbdata.store`` module docstring: Chunk cache): once a batch
+asks again for a record of a chunk (histories and later epochs do), reading it is numpy indexing
+of cached chunks (0.1 ms a field). Each
+process has its own cache (a worker reopens the store with the budget of the store the dataset was
+made from), so the budget counts once per worker. ``in_memory=True`` instead reads each needed
+field whole once per process and serves batches from memory: the same bytes, for stores whose read
+fields fit in RAM once per worker (about 8 kB a record: a paper-scale panel takes ~10 MB, 100 k
+records ~0.8 GB). ``measure`` times the loader in samples/s.
 """
 
 from __future__ import annotations
@@ -36,7 +40,6 @@ import copy
 import os
 import time
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -78,8 +81,10 @@ class TransitionDataset(Dataset):
         if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
             raise SchemaError(f"history budget k must be an integer >= 1, got {k!r}")
         opened = store if isinstance(store, Store) else Store.open(store)
-        self.path = Path(opened.path)
+        self.path = opened.path  # a Path, or the URL string of an fsspec store (Path would mangle "file://")
         self.content_hash = opened.content_hash
+        # Workers reopen the store with this process's chunk-cache budget (0: off).
+        self._cache_bytes = opened.chunk_cache.max_bytes if opened.chunk_cache is not None else 0
         self.window, self.k, self.in_memory = window, int(k), bool(in_memory)
         view = TransitionView(opened, records=records, window=window, k=self.k)
         # The view without its store: what a worker needs besides a store it opens itself.
@@ -99,7 +104,7 @@ class TransitionDataset(Dataset):
     def view(self) -> TransitionView:
         """This process's TransitionView, reopening the store in a new (worker) process."""
         if self._view is None or self._pid != os.getpid():
-            store = Store.open(self.path)
+            store = Store.open(self.path, chunk_cache_bytes=self._cache_bytes)
             if store.content_hash != self.content_hash:
                 raise StoreError(
                     f"{self.path}: content hash {store.content_hash[:16]} differs from "
@@ -162,13 +167,37 @@ class _Items(Sequence):
 
 
 def collate(items: Sequence[Mapping[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
-    """DataLoader ``collate_fn``: in the main process (num_workers=0) the batch ``__getitems__`` read,
-    as is, without splitting it into items and stacking them back; else default_collate (which, in a
-    worker, stacks straight into the shared memory the batch travels in). Equal to default_collate
-    bit for bit."""
-    if isinstance(items, _Items) and get_worker_info() is None:
-        return items.batch
+    """DataLoader ``collate_fn``: the batch ``__getitems__`` read, without splitting it into items and
+    stacking them back: as is in the main process (num_workers=0), copied into one shared-memory
+    block in a worker (each key a view of it, so the batch crosses to the main process as one
+    block, not one per key); other items go to default_collate. Equal to default_collate bit for
+    bit."""
+    if isinstance(items, _Items):
+        return items.batch if get_worker_info() is None else _shared_batch(items.batch)
     return default_collate(items)
+
+
+_ALIGN_BYTES = 64  # each key's view starts on a cache line (and on its dtype's alignment)
+
+
+def _shared_batch(batch: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``batch`` copied into one block of shared memory, each tensor a contiguous view of it.
+
+    default_collate in a worker puts each key in its own shared-memory block, and each block costs
+    a file descriptor and a mapping in both processes: measured with a fixed 64-record batch (20
+    keys, 2 MB) through 2 workers on 2 busy cores, 6,500 samples/s one block per key, 17,800 one
+    block per batch."""
+    offsets, total = [], 0
+    for t in batch.values():
+        offsets.append(total)
+        total += -(-t.numel() * t.element_size() // _ALIGN_BYTES) * _ALIGN_BYTES
+    block = torch.empty(0, dtype=torch.uint8).set_(torch.UntypedStorage._new_shared(max(total, 1)))
+    out = {}
+    for (key, t), o in zip(batch.items(), offsets, strict=True):
+        view = block[o:o + t.numel() * t.element_size()].view(t.dtype).view(t.shape)
+        view.copy_(t)
+        out[key] = view
+    return out
 
 
 class _FieldCache:
