@@ -29,7 +29,7 @@ import zarr
 
 from pbdata.errors import StoreError
 from pbdata.schema import SCHEMA_VERSION
-from pbdata.store import Store, _check_writable, _read_only_refusal, code_version, content_hash, copy_keys
+from pbdata.store import Store, _check_writable, code_version, content_hash, copy_keys, read_only_refusal
 
 Migration = Callable[[zarr.Group, dict], dict]
 
@@ -58,7 +58,7 @@ def migrate(src: str | os.PathLike, out: str | os.PathLike) -> tuple[Store, list
     SCHEMA_VERSION as the new directory store ``out``; return (the new store opened, the versions
     passed through, e.g. ["0.9", "1.0"], or ["1.0"] for a store already current, which is copied
     unchanged with the same content hash). Nothing is written when a check fails."""
-    if (refusal := _read_only_refusal(out)) is not None:
+    if (refusal := read_only_refusal(out)) is not None:
         raise StoreError(refusal.replace("(--out DIR.zarr)", "(--out NEW.zarr)"))
     loc, group = Store._open_group(src)
     meta = dict(group.attrs["pilebelief"])

@@ -43,7 +43,7 @@ import pandas as pd
 from pbdata import splits
 from pbdata.errors import PbdataError
 from pbdata.schema import FIELD_BY_NAME, OUTCOME_NAMES, REQUIRED_FIELDS, SCALAR_FIELDS
-from pbdata.store import RECORD_SHARD, Store, code_version
+from pbdata.store import RECORD_SHARD, Store, code_version, is_url, read_only_refusal
 
 STATS_ATTR = "pilebelief_stats"
 QUANTILES = (0.01, 0.05, 0.25, 0.5, 0.75, 0.95, 0.99)
@@ -101,7 +101,13 @@ def _origin(stores: Sequence[Store]) -> tuple[str, dict]:
                                         "config": s.config} for s in ordered]}
 
 
-def _check_out(out: str | os.PathLike, overwrite: bool, inputs: Sequence[Store] = ()) -> Path:
+def _check_out(out: str | os.PathLike, overwrite: bool, inputs: Sequence[Store] = (), store: bool = True) -> Path:
+    """``out`` as a local path, refused (OpsError) when it is a URL, a zip store (``store``), one of
+    the inputs, or an existing path without ``overwrite``: checked before anything is written."""
+    if store and (refusal := read_only_refusal(out)) is not None:
+        raise OpsError(refusal)
+    if is_url(out):  # Path() would turn "memory://x" into a local folder "memory:/x"
+        raise OpsError(f"{out}: exports are written to local files; pass a local path as --out")
     out = Path(out)
     if any(out.resolve() == Path(s.path).resolve() for s in inputs):
         raise OpsError(f"{out}: is also an input; write to another --out")
@@ -404,10 +410,10 @@ def export(src: str | os.PathLike, out: str | os.PathLike, fmt: str, *, overwrit
             raise OpsError("--format parquet needs pyarrow: pip install 'pilebelief[export]' (or pyarrow); "
                            "--format npz needs nothing more") from None
     store = Store.open(src)
-    out = Path(out)
+    out = _check_out(out, overwrite, store=False)
     paths = [out, out.with_suffix(".crops.npz")] if fmt == "parquet" else [out]
     for p in paths:
-        _check_out(p, overwrite)
+        _check_out(p, overwrite, store=False)
     n = store.n_records
     cols = _table_columns(store)
     tmp = [p.with_name(f".{p.name}.partial") for p in paths]  # renamed at the end: a failure leaves nothing

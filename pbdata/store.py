@@ -270,7 +270,7 @@ def is_url(path: str | os.PathLike) -> bool:
     return isinstance(path, str) and ("://" in path or "::" in path)
 
 
-def _read_only_refusal(path: str | os.PathLike) -> str | None:
+def read_only_refusal(path: str | os.PathLike) -> str | None:
     """The one-line error for a write to a zip or URL store, or None for a directory path."""
     if is_url(path) or Path(path).suffix.lower() == ".zip":
         return (f"{path}: zip and URL stores are read-only; write to a directory (--out DIR.zarr), then pack it "
@@ -537,7 +537,7 @@ class Store:
         """
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
-        if (refusal := _read_only_refusal(path)) is not None:
+        if (refusal := read_only_refusal(path)) is not None:
             raise StoreError(refusal)
         path = Path(path)
         _check_writable(path)
@@ -840,7 +840,7 @@ class Store:
         content hash unchanged. Holds the writer lock while writing; zip and URL stores are
         read-only (StoreError), and so is a store whose writer is running."""
         self._check_annotation_name(name)
-        if (refusal := _read_only_refusal(self.path)) is not None:
+        if (refusal := read_only_refusal(self.path)) is not None:
             raise StoreError(refusal)
         if self.writable:  # through the writer's own group, so its next commit keeps the annotation
             self._group.attrs[name] = value

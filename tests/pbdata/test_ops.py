@@ -85,6 +85,23 @@ def test_select_bad_input_exits_2_and_writes_nothing(src, tmp_path, capsys, argv
     assert not out.exists() and list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["select", "{src}", "--out", "memory://sel.zarr", "--valid"], "zip and URL stores are read-only"),
+    (["select", "{src}", "--out", "{tmp}/sel.zip", "--valid"], "zip and URL stores are read-only"),
+    (["merge", "{src}", "{src}", "--out", "memory://m.zarr"], "zip and URL stores are read-only"),
+    (["export", "{src}", "--format", "npz", "--out", "memory://t.npz"], "exports are written to local files"),
+])
+def test_a_url_or_zip_out_is_refused_before_anything_is_written(src, tmp_path, monkeypatch, capsys, argv, message):
+    """An --out that names a URL (or, for a store, a zip) is one line, exit 2, and no local folder such as
+    "memory:/sel.zarr" (what Path() makes of the URL) appears."""
+    monkeypatch.chdir(tmp_path)
+    argv = [a.format(src=src.path, tmp=tmp_path) for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_existing_out_is_refused_without_overwrite(src, tmp_path, capsys):
     """select, merge and export refuse an existing --out (exit 2) and replace it with --overwrite."""
     out = tmp_path / "o.zarr"
