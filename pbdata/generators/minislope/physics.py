@@ -228,21 +228,24 @@ class _Cut:
 
 
 @dataclasses.dataclass(frozen=True)
-class _Pocket:
+class _Moved:
+    """What a pocket run-out or a failure moved."""
+
     moved_m3: float
-    captured_m3: float
-    q_fp_m3: float
-    q_crop_m3: float
+    captured_m3: float  # the part that fell into the bucket
+    q_fp_m3: float  # net volume into the footprint
+    q_crop_m3: float  # net volume into the crop
     box: tuple[int, int, int, int]  # changed cells
 
+    @classmethod
+    def none(cls) -> _Moved:
+        return cls(0.0, 0.0, 0.0, 0.0, (0, 0, 0, 0))
 
-@dataclasses.dataclass(frozen=True)
-class _Fail:
-    moved_m3: float
-    captured_m3: float
-    q_fp_m3: float
-    q_crop_m3: float
-    box: tuple[int, int, int, int]  # changed cells
+    @classmethod
+    def from_kernel(cls, out: tuple, cell_m: float) -> _Moved:
+        """From a kernel's (moved, captured, q_fp, q_crop as height sums [m], r0, r1, c0, c1)."""
+        a = cell_m * cell_m
+        return cls(out[0] * a, out[1] * a, out[2] * a, out[3] * a, tuple(out[4:8]))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -317,17 +320,15 @@ def _cut(world: World, action: Action, cfg: MiniSlopeConfig) -> _Cut:
                 rows, cols, engaged, loose * cell * cell)
 
 
-def _pocket(world: World, cut: _Cut, cfg: MiniSlopeConfig, dry: bool = False) -> _Pocket:
+def _pocket(world: World, cut: _Cut, cfg: MiniSlopeConfig, dry: bool = False) -> _Moved:
     """Run-out of the hidden loose pockets the sweep opened (``_pocket_kernel``)."""
     if cut.box[1] <= cut.box[0] or not _any_nonzero(world.pocket_m):
-        return _Pocket(0.0, 0.0, 0.0, 0.0, (0, 0, 0, 0))
+        return _Moved.none()
     reach = int(math.floor(cfg.material.pocket_reach_m / world.cell_size_m))
     # the pocket runs once the lip has passed: its material lands on the trench floor, not in the bucket
     out = _pocket_kernel(world.height_m, world.support_m, world.loosened, world.pocket_m, world.pocket_id, cut.labels,
                          cut.rows, cut.cols, reach, 0.0, dry)
-    moved, captured, q_fp, q_crop, br0, br1, bc0, bc1 = out
-    a = world.cell_size_m**2
-    return _Pocket(moved * a, captured * a, q_fp * a, q_crop * a, (br0, br1, bc0, bc1))
+    return _Moved.from_kernel(out, world.cell_size_m)
 
 
 def pocket_runout_m3(world: World, action: Action, cfg: MiniSlopeConfig) -> float:
@@ -346,11 +347,11 @@ def pocket_runout_m3(world: World, action: Action, cfg: MiniSlopeConfig) -> floa
     return float(out[0]) * world.cell_size_m**2
 
 
-def _fail(world: World, cut: _Cut, cfg: MiniSlopeConfig) -> _Fail:
+def _fail(world: World, cut: _Cut, cfg: MiniSlopeConfig) -> _Moved:
     """Localized failure of faces around the footprint that are taller than the hidden failure height."""
     fr0, fr1, fc0, fc1 = cut.box
     if fr1 <= fr0:
-        return _Fail(0.0, 0.0, 0.0, 0.0, (0, 0, 0, 0))
+        return _Moved.none()
     n, mg, cell, mat = world.height_m.shape[0], cfg.failure.margin_cells, world.cell_size_m, world.material
     out = _fail_kernel(
         world.height_m, world.support_m, world.loosened, cut.labels,
@@ -359,18 +360,16 @@ def _fail(world: World, cut: _Cut, cfg: MiniSlopeConfig) -> _Fail:
         math.tan(math.radians(mat.failure_angle_deg)),
         math.tan(math.radians(mat.repose_deg)), cell, cfg.failure.path_cells, cfg.bucket.capture_frac, True, cut.hmin_m, fr0, fr1, fc0, fc1,
     )  # fmt: skip
-    moved, captured, q_fp, q_crop, br0, br1, bc0, bc1 = out
-    a = cell * cell
-    return _Fail(moved * a, captured * a, q_fp * a, q_crop * a, (br0, br1, bc0, bc1))
+    return _Moved.from_kernel(out, cell)
 
 
-def _load_m3(world: World, cut: _Cut, pocket: _Pocket, fail: _Fail) -> tuple[float, float]:
+def _load_m3(world: World, cut: _Cut, pocket: _Moved, fail: _Moved) -> tuple[float, float]:
     """(bank, loose) volume that entered the bucket before spilling [m3]; failed blocks break up and swell."""
     captured = pocket.captured_m3 + fail.captured_m3
     return cut.cut_m3 + captured, cut.cut_loose_m3 + captured * world.material.swell
 
 
-def _spill(world: World, cut: _Cut, pocket: _Pocket, fail: _Fail) -> float:
+def _spill(world: World, cut: _Cut, pocket: _Moved, fail: _Moved) -> float:
     """Return loose load above capacity to the lip cells; returns the spilled bank volume [m3] (the
     height map carries bank volume, so the spill lands at the load's mean bank / loose ratio)."""
     bank, loose = _load_m3(world, cut, pocket, fail)
@@ -385,7 +384,7 @@ def _spill(world: World, cut: _Cut, pocket: _Pocket, fail: _Fail) -> float:
     return excess_bank
 
 
-def _relax(world: World, cut: _Cut, pocket: _Pocket, fail: _Fail, cfg: MiniSlopeConfig) -> _Relax:
+def _relax(world: World, cut: _Cut, pocket: _Moved, fail: _Moved, cfg: MiniSlopeConfig) -> _Relax:
     """Critical-slope relaxation starting from the cells the cut, pocket run-out, failure and spill changed."""
     n = world.height_m.shape[0]
     fr0, fr1, fc0, fc1 = cut.box
@@ -420,7 +419,7 @@ def _relax(world: World, cut: _Cut, pocket: _Pocket, fail: _Fail, cfg: MiniSlope
 
 
 def _measure(
-    world: World, cut: _Cut, pocket: _Pocket, fail: _Fail, spilled_m3: float, rel: _Relax, cfg: MiniSlopeConfig,
+    world: World, cut: _Cut, pocket: _Moved, fail: _Moved, spilled_m3: float, rel: _Relax, cfg: MiniSlopeConfig,
     rng: np.random.Generator,
 ) -> ScoopResult:
     """Outcomes [V, F, q, R] from the stage results, with measurement noise on V and F."""
