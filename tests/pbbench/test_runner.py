@@ -53,6 +53,15 @@ def test_run_list_names_every_table_and_a_missing_name_is_one_line():
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--list" in r.stderr
 
 
+def test_every_list_line_names_the_stores_it_reads():
+    """Each name that reads data names its stores in its `--list` line's last parenthesis (what the
+    missing-store errors are made from); claims and all read leaderboards and other names only."""
+    silent = {n for n in tables.NAMES if not tables.stores_read(n)}
+    assert silent == {"claims", "all"}
+    assert tables.stores_read("signal") == tables.SIGNAL_PANELS
+    assert set(tables.READERS["mpm"]) == {"table4", "table7", "table8", "table9", "transfer"}
+
+
 def test_perf_mpm_rejects_a_bad_scoop_count_before_simulating():
     """`pbbench perf mpm --scoops 0` is a usage error naming the flag (exit 2), not a simulation."""
     r = subprocess.run([sys.executable, "-m", "pbbench.cli", "perf", "mpm", "--scoops", "0"], capture_output=True,
