@@ -411,9 +411,7 @@ def export(src: str | os.PathLike, out: str | os.PathLike, fmt: str, *, overwrit
                            "--format npz needs nothing more") from None
     store = Store.open(src)
     out = _check_out(out, overwrite, store=False)
-    paths = [out, out.with_suffix(".crops.npz")] if fmt == "parquet" else [out]
-    for p in paths:
-        _check_out(p, overwrite, store=False)
+    paths = [out, _check_out(out.with_suffix(".crops.npz"), overwrite, store=False)] if fmt == "parquet" else [out]
     n = store.n_records
     cols = _table_columns(store)
     tmp = [p.with_name(f".{p.name}.partial") for p in paths]  # renamed at the end: a failure leaves nothing

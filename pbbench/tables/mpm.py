@@ -100,7 +100,9 @@ def _rows(errors: dict[int, pd.DataFrame], conditions, paper: dict, subset=None)
     return rows
 
 
-def _meta(ctx: RunContext, title: str) -> dict:
+def run_meta(ctx: RunContext, title: str) -> dict:
+    """Meta of an MPM-protocol table (table4, 7-9 and the transfer study): the collection's hash and
+    provenance, the MPM training budget, and ``title`` marked PARTIAL on a partial collection."""
     store = ctx.mpm_store()
     if store.complete is False:
         title += f" - PARTIAL collection ({store.units_done} of {store.planned_units} units), not a leaderboard"
@@ -114,7 +116,7 @@ def _meta(ctx: RunContext, title: str) -> dict:
 
 def table4(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     """Held-out material groups: H mm, V L, F kN for Local, Fixed first three, Recent three."""
-    return _rows(fold_errors(ctx), CONDITIONS, PAPER_TABLE4), _meta(ctx, "Newton/MPM held-out materials (paper Table 4)")
+    return _rows(fold_errors(ctx), CONDITIONS, PAPER_TABLE4), run_meta(ctx, "Newton/MPM held-out materials (paper Table 4)")
 
 
 def table7(ctx: RunContext) -> tuple[list[lb.Row], dict]:
@@ -136,21 +138,21 @@ def table7(ctx: RunContext) -> tuple[list[lb.Row], dict]:
             diffs = np.mean([mpm.per_material(e[e["condition"] == a], m).to_numpy()
                              - mpm.per_material(e[e["condition"] == b], m).to_numpy() for e in errors.values()], 0)
             rows.append(lb.Row(f"{a} - {b}", m, list(diffs), PAPER_DIFFS.get((f"{a} - {b}", m)), unit="material"))
-    meta = _meta(ctx, "Newton/MPM errors by held-out material group (paper Table 7)")
+    meta = run_meta(ctx, "Newton/MPM errors by held-out material group (paper Table 7)")
     return rows, meta | {"figure": ("fig_mpm_materials", "mpm_material_bars")}
 
 
 def table8(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     """The second collection wave ("added") subset of the table4 targets."""
     return (_rows(fold_errors(ctx), CONDITIONS, PAPER_TABLE8, lambda e: e["collection"] == "added"),
-            _meta(ctx, "Newton/MPM newly collected target subset (paper Table 8)"))
+            run_meta(ctx, "Newton/MPM newly collected target subset (paper Table 8)"))
 
 
 def table9(ctx: RunContext) -> tuple[list[lb.Row], dict]:
     """15-m scenes: Local, in-view history masking and full recent history."""
     return (_rows(fold_errors(ctx), ("Local", "In-view history", "Recent three"), PAPER_TABLE9,
                   lambda e: e["source"] == SOURCE_15M),
-            _meta(ctx, "Newton/MPM history masking in the 15-m scenes (paper Table 9)"))
+            run_meta(ctx, "Newton/MPM history masking in the 15-m scenes (paper Table 9)"))
 
 
 MPM_TABLES = {"table4": table4, "table7": table7, "table8": table8, "table9": table9}

@@ -235,7 +235,7 @@ def transfer_study(ctx: RunContext, fractions: Sequence[float] = FRACTIONS) -> t
                        f"mpm --scale {ctx.scale} --out {path}` (paper scale on a GPU, docs/mpm.md) and pass "
                        f"--mpm-store {path}")
     errors, info = collect_errors(ctx, fractions)
-    meta = mpm_tables._meta(ctx, "Transfer: MiniSlope pretraining fine-tuned on the Newton/MPM folds against MPM "
+    meta = mpm_tables.run_meta(ctx, "Transfer: MiniSlope pretraining fine-tuned on the Newton/MPM folds against MPM "
                                  "alone, at fractions of each fold's training records (table4 protocol)")
     meta["datasets"] = info["datasets"]
     meta["config"]["transfer"] = {
