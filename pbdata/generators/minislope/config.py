@@ -109,6 +109,14 @@ class MaterialConfig:
     """Smallest support depth below the initial surface [m]."""
     loosened_mean: tuple[float, float] = (0.0, 1.0)
     """Range of the world-mean loosened fraction of the initial ground [-] (1 = fully loosened)."""
+    loosened_mode_width: float = 1.0
+    """Width of each of the two modes of the world-mean loosened fraction, as a share of ``loosened_mean`` [-]:
+    below 1, a world's ground is either nearly virgin (the lower end of the range) or reworked fill (the
+    upper end), equally often; 1 draws the mean uniformly over the whole range."""
+    spoil_loose_depth_m: float = 0.0
+    """Cut depth over which a spoil deposit's thickness sets its column's loosened fraction [m]: the column
+    is 1 - (1 - L) (1 - min(1, deposit / depth)) loosened, so a thin skin of spoil over firm ground adds
+    little; 0: every column under more than 1 cm of spoil is fully loosened."""
     loosened_corr_m: float = 6.0
     """Correlation length of the initial loosened field [m]."""
     loosened_std: float = 0.15
@@ -143,6 +151,8 @@ class MaterialConfig:
         _range("support_corr_m", self.support_corr_m, 0.0, 30.0, lo_open=True)
         _in("support_depth_min_m", self.support_depth_min_m, 0.0, 5.0, lo_open=False)
         _range("loosened_mean", self.loosened_mean, 0.0, 1.0)
+        _in("loosened_mode_width", self.loosened_mode_width, 0.0, 1.0)
+        _in("spoil_loose_depth_m", self.spoil_loose_depth_m, 0.0, 5.0, lo_open=False)
         _in("loosened_corr_m", self.loosened_corr_m, 0.0, 30.0)
         _in("loosened_std", self.loosened_std, 0.0, 5.0, lo_open=False)
         _in("loose_cutting_drop", self.loose_cutting_drop, 0.0, 0.9, lo_open=False)

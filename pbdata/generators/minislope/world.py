@@ -317,8 +317,8 @@ def sample_geometry(cfg: MiniSlopeConfig, rng: np.random.Generator, kind: str | 
 
 
 def render_geometry(geom: Geometry, cfg: MiniSlopeConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(height_m, deposit_m, dug) (N, N): surface incl. deposits, the loose-deposit thickness, and a mask
-    of cells touched by earlier digging (trench floors and deposits). Deterministic in ``geom``."""
+    """(height_m, deposit_m, trench) (N, N): surface incl. deposits, the loose-deposit thickness, and the
+    mask of earlier trench floors. Deterministic in ``geom``."""
     w = cfg.world
     n, cell = w.cell_count, w.cell_size_m
     yy, xx = (np.mgrid[0:n, 0:n] + 0.5) * cell  # (N, N) each
@@ -342,20 +342,19 @@ def render_geometry(geom: Geometry, cfg: MiniSlopeConfig) -> tuple[np.ndarray, n
         z = np.where(p > geom.face_offset_m, np.maximum(z - geom.face_height_m, 0.0), z)
     rough_rng = np.random.default_rng(geom.roughness_seed)
     z = z + w.roughness_m * smooth_field(rough_rng, n, cell, w.roughness_corr_m) * (z > 0.0)
-    dug = np.zeros((n, n), bool)
+    trench = np.zeros((n, n), bool)
     for x, y, head, length, width, depth in geom.digs:
         ch, sh = math.cos(head), math.sin(head)
         a = (xx - x) * ch + (yy - y) * sh
         b = -(xx - x) * sh + (yy - y) * ch
         inside = (a >= 0.0) & (a <= length) & (np.abs(b) <= 0.5 * width)
         z = np.where(inside, z - depth, z)
-        dug |= inside
+        trench |= inside
     deposit = np.zeros((n, n))
     for x, y, radius, hgt in geom.deposits:
         d2 = (xx - x) ** 2 + (yy - y) ** 2
         deposit += hgt * portable_math.exp(-0.5 * d2 / radius**2) * (d2 < 9.0 * radius**2)
-    dug |= deposit > 0.01
-    return w.floor_m + z + deposit, deposit, dug
+    return w.floor_m + z + deposit, deposit, trench
 
 
 _RENDER_CACHE: dict = {}
@@ -418,7 +417,7 @@ def make_world(
     mc, w = cfg.material, cfg.world
     if not isinstance(geometry, Geometry):
         geometry = sample_geometry(cfg, rng, geometry)
-    height, deposit, dug = _render_cached(geometry, cfg)
+    height, deposit, trench = _render_cached(geometry, cfg)
     drawn = sample_material(cfg, rng)
     material = drawn if material is None else material
     depth_mean = rng.uniform(*mc.support_depth_m)
@@ -429,9 +428,7 @@ def make_world(
     depth = depth_mean + mc.support_depth_std_m * smooth_field(rng, n, cell, corr)
     depth = np.maximum(depth, mc.support_depth_min_m)
     support = np.ascontiguousarray(height - deposit - depth)
-    loose_mean = rng.uniform(*mc.loosened_mean)
-    loosened = np.clip(loose_mean + mc.loosened_std * smooth_field(rng, n, cell, mc.loosened_corr_m), 0.0, 1.0)
-    loosened[dug] = 1.0
+    loosened = _initial_loosened(mc, rng, n, cell, deposit, trench)
     # material zones: log-normal fields about the world means, metres of correlation length
     mat_corr = rng.uniform(*mc.material_corr_m)
     cutting_f, cohesion_f = smooth_field_pair(rng, n, cell, mat_corr)
@@ -454,6 +451,29 @@ def make_world(
         pocket = np.ascontiguousarray(np.where(pocket > 0.02, pocket, 0.0))
     return World(height, support, np.ascontiguousarray(loosened), material, cell, w.floor_m, geometry,
                  np.ascontiguousarray(cutting), np.ascontiguousarray(cohesion), pocket)
+
+
+def _initial_loosened(mc, rng: np.random.Generator, n: int, cell: float, deposit_m: np.ndarray,
+                      trench: np.ndarray) -> np.ndarray:
+    """(N, N) initial loosened fraction: a world mean (``loosened_mean``, bimodal when
+    ``loosened_mode_width`` < 1), a smooth field about it, earlier trench floors fully loosened, and the
+    loose spoil of the deposits (fully loose where any, or by its share of ``spoil_loose_depth_m``)."""
+    lo, hi = mc.loosened_mean
+    if mc.loosened_mode_width >= 1.0:
+        loose_mean = rng.uniform(lo, hi)
+    else:  # virgin or reworked ground: the lower or the upper end of the range, equally often
+        u = rng.uniform()
+        half = 0.5 * mc.loosened_mode_width * (hi - lo)
+        loose_mean = lo + 2.0 * u * half if u < 0.5 else hi - 2.0 * (1.0 - u) * half
+    loosened = np.clip(loose_mean + mc.loosened_std * smooth_field(rng, n, cell, mc.loosened_corr_m), 0.0, 1.0)
+    if mc.spoil_loose_depth_m > 0.0:
+        # the bucket's cut meets spoil over its thickness and the ground below over the rest
+        spoil = np.minimum(deposit_m / mc.spoil_loose_depth_m, 1.0)
+        loosened = 1.0 - (1.0 - loosened) * (1.0 - spoil)
+        loosened[trench] = 1.0
+    else:
+        loosened[trench | (deposit_m > 0.01)] = 1.0
+    return loosened
 
 
 def settle_neutral(height_m: np.ndarray, cfg: MiniSlopeConfig) -> None:
