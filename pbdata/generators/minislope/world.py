@@ -428,7 +428,7 @@ def make_world(
     depth = depth_mean + mc.support_depth_std_m * smooth_field(rng, n, cell, corr)
     depth = np.maximum(depth, mc.support_depth_min_m)
     support = np.ascontiguousarray(height - deposit - depth)
-    loosened = _initial_loosened(mc, rng, n, cell, deposit, trench)
+    loosened = _initial_loosened(mc, rng, cell, deposit, trench)
     # material zones: log-normal fields about the world means, metres of correlation length
     mat_corr = rng.uniform(*mc.material_corr_m)
     cutting_f, cohesion_f = smooth_field_pair(rng, n, cell, mat_corr)
@@ -453,7 +453,7 @@ def make_world(
                  np.ascontiguousarray(cutting), np.ascontiguousarray(cohesion), pocket)
 
 
-def _initial_loosened(mc, rng: np.random.Generator, n: int, cell: float, deposit_m: np.ndarray,
+def _initial_loosened(mc, rng: np.random.Generator, cell: float, deposit_m: np.ndarray,
                       trench: np.ndarray) -> np.ndarray:
     """(N, N) initial loosened fraction: a world mean (``loosened_mean``, bimodal when
     ``loosened_mode_width`` < 1), a smooth field about it, earlier trench floors fully loosened, and the
@@ -465,14 +465,15 @@ def _initial_loosened(mc, rng: np.random.Generator, n: int, cell: float, deposit
         u = rng.uniform()
         half = 0.5 * mc.loosened_mode_width * (hi - lo)
         loose_mean = lo + 2.0 * u * half if u < 0.5 else hi - 2.0 * (1.0 - u) * half
-    loosened = np.clip(loose_mean + mc.loosened_std * smooth_field(rng, n, cell, mc.loosened_corr_m), 0.0, 1.0)
+    field = smooth_field(rng, deposit_m.shape[0], cell, mc.loosened_corr_m)
+    loosened = np.clip(loose_mean + mc.loosened_std * field, 0.0, 1.0)
     if mc.spoil_loose_depth_m > 0.0:
         # the bucket's cut meets spoil over its thickness and the ground below over the rest
         spoil = np.minimum(deposit_m / mc.spoil_loose_depth_m, 1.0)
         loosened = 1.0 - (1.0 - loosened) * (1.0 - spoil)
-        loosened[trench] = 1.0
     else:
-        loosened[trench | (deposit_m > 0.01)] = 1.0
+        loosened[deposit_m > 0.01] = 1.0
+    loosened[trench] = 1.0
     return loosened
 
 

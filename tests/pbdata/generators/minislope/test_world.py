@@ -12,6 +12,7 @@ from pbdata.generators.minislope import (
     hidden_params,
     render_geometry,
 )
+from pbdata.generators.minislope.world import _initial_loosened
 
 CFG = MiniSlopeConfig()
 
@@ -30,10 +31,7 @@ def test_world_copy_is_independent_and_hidden_params_complete(worlds):
 
 
 def _loosened(material, rng_seed, deposit_m, trench):
-    from pbdata.generators.minislope.world import _initial_loosened
-
-    n = deposit_m.shape[0]
-    return _initial_loosened(material, np.random.default_rng(rng_seed), n, CFG.world.cell_size_m, deposit_m, trench)
+    return _initial_loosened(material, np.random.default_rng(rng_seed), CFG.world.cell_size_m, deposit_m, trench)
 
 
 def test_a_thin_spoil_skin_loosens_its_column_by_its_share_of_the_cut_depth(worlds):
