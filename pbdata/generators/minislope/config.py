@@ -109,17 +109,17 @@ class MaterialConfig:
     """Smallest support depth below the initial surface [m]."""
     loosened_mean: tuple[float, float] = (0.0, 1.0)
     """Range of the world-mean loosened fraction of the initial ground [-] (1 = fully loosened)."""
-    loosened_mode_width: float = 1.0
+    loosened_mode_width: float = 0.1
     """Width of each of the two modes of the world-mean loosened fraction, as a share of ``loosened_mean`` [-]:
     below 1, a world's ground is either nearly virgin (the lower end of the range) or reworked fill (the
     upper end), equally often; 1 draws the mean uniformly over the whole range."""
-    spoil_loose_depth_m: float = 0.0
+    spoil_loose_depth_m: float = 0.5
     """Cut depth over which a spoil deposit's thickness sets its column's loosened fraction [m]: the column
     is 1 - (1 - L) (1 - min(1, deposit / depth)) loosened, so a thin skin of spoil over firm ground adds
     little; 0: every column under more than 1 cm of spoil is fully loosened."""
     loosened_corr_m: float = 6.0
     """Correlation length of the initial loosened field [m]."""
-    loosened_std: float = 0.15
+    loosened_std: float = 0.05
     """Standard deviation of the initial loosened field about its world mean (before clipping to [0, 1]) [-]."""
     loose_cutting_drop: float = 0.7
     """Fraction of the cutting resistance lost in fully loosened ground [-]; partly loosened ground
