@@ -20,6 +20,8 @@ from pbdata.generators.minislope.relax import max_excess_m
 from pbdata.generators.minislope.world import Material
 
 CFG = MiniSlopeConfig()
+HALF_LOOSE = dataclasses.replace(CFG, material=dataclasses.replace(CFG.material, loosened_mean=(0.5, 0.5)))
+"""Half-loosened ground: in fully loosened ground (a reworked-fill world) cohesion no longer sets R."""
 
 
 def _episode(world: World, seed: int, n: int):
@@ -106,14 +108,14 @@ def test_measurement_noise_only_on_volume_and_force(worlds):
 
 def _outcome(base: World, action: Action, support_depth: float | None = None, **material) -> np.ndarray:
     m = dataclasses.replace(base.material, **material)
-    w = make_world(CFG, np.random.default_rng(7), geometry=base.geometry, material=m,
+    w = make_world(HALF_LOOSE, np.random.default_rng(7), geometry=base.geometry, material=m,
                    support_depth_mean_m=support_depth)
-    return scoop(w, action, CFG, np.random.default_rng(0)).outcome_true
+    return scoop(w, action, HALF_LOOSE, np.random.default_rng(0)).outcome_true
 
 
 def test_outcomes_move_with_each_hidden_parameter():
     """At fixed geometry, fields and action, r = [V, F, q, R] responds to every hidden parameter."""
-    base = make_world(CFG, np.random.default_rng(7), geometry="heap",
+    base = make_world(HALF_LOOSE, np.random.default_rng(7), geometry="heap",
                       material=Material(repose_deg=33.0, cohesion_kpa=0.7, cutting_kpa=100.0, density_kg_m3=1500.0))
     g = base.geometry
     action = Action(g.center_x_m - 4.0, g.center_y_m, 0.0, 3.0, 0.6, 1.5, 30.0)

@@ -2,8 +2,7 @@
 
 The default run checks the committed report: made on the data this code generates (its dataset
 hashes are the golden paper hashes, which test_portable_data.py regenerates) and every gate of
-docs/minislope.md ("Signal") holds in it, except the loosened-ground gate, which is recorded as not met. The
-slow test regenerates the four paper panels (about a minute each on 2 cores) and recomputes the
+docs/minislope.md ("Signal") holds in it. The slow test regenerates the four paper panels (about a minute each on 2 cores) and recomputes the
 report from scratch.
 """
 
@@ -19,8 +18,6 @@ from pbdata.generators.minislope import signal
 
 REPORT = Path(__file__).resolve().parents[4] / "leaderboards" / "signal.json"
 GOLDEN = json.loads((Path(__file__).parents[1] / "golden_hashes.json").read_text())["paper"]
-HOLDING = [g for g in signal.GATES if not g.startswith("V or dH loosened")]
-NOT_MET = [g for g in signal.GATES if g.startswith("V or dH loosened")]
 
 
 def _committed() -> dict:
@@ -37,16 +34,9 @@ def test_committed_report_is_of_the_data_this_code_generates():
 @pytest.mark.parametrize("panel", ["ablation", "tiles", "decision"])
 def test_committed_report_passes_the_signal_gates(panel):
     gates = _committed()["gates"][panel]
-    failed = [g for g in HOLDING if not gates[g]]
+    assert set(gates) == set(signal.GATES)
+    failed = [g for g in signal.GATES if not gates[g]]
     assert not failed, f"{panel}: {failed}"
-
-
-@pytest.mark.parametrize("panel", ["ablation", "tiles", "decision"])
-def test_loosened_gate_is_recorded_as_not_met(panel):
-    """The loosened-ground block explains less than 0.15 of V and of terrain change: recorded here so a
-    change that makes it hold (and this test fail) updates the report, the docs and this file."""
-    gates = _committed()["gates"][panel]
-    assert not any(gates[g] for g in NOT_MET)
 
 
 def test_revisit_ceiling_in_committed_report():
@@ -78,4 +68,4 @@ def test_paper_panels_pass_the_signal_gates(tmp_path):
             assert report["revisit_ceiling_mm"] >= 3.0
             continue
         gates = signal.gates(report)
-        assert all(gates[g] for g in HOLDING), {g: v for g, v in gates.items() if not v}
+        assert all(gates[g] for g in signal.GATES), {g: v for g, v in gates.items() if not v}

@@ -35,13 +35,13 @@ def _loosened(material, rng_seed, deposit_m, trench):
 
 
 def test_a_thin_spoil_skin_loosens_its_column_by_its_share_of_the_cut_depth(worlds):
-    """Shipped: every column under > 1 cm of spoil is fully loosened. With ``spoil_loose_depth_m`` the
-    column is 1 - (1 - L)(1 - min(1, deposit / depth)): a 2 cm skin over firm ground stays nearly
+    """``spoil_loose_depth_m`` 0 (MiniSlope 2.0): every column under > 1 cm of spoil is fully loosened.
+    Above 0 the column is 1 - (1 - L)(1 - min(1, deposit / depth)): a 2 cm skin over firm ground stays nearly
     firm, spoil deeper than the depth is fully loose, earlier trench floors stay fully loose."""
     _, deposit, trench = render_geometry(worlds[0].geometry, CFG)
     assert trench.any() and (deposit > 0.01).any()
     none = np.zeros_like(trench)
-    firm = dataclasses.replace(CFG.material, loosened_mean=(0.0, 0.0))
+    firm = dataclasses.replace(CFG.material, loosened_mean=(0.0, 0.0), spoil_loose_depth_m=0.0)
     graded = dataclasses.replace(firm, spoil_loose_depth_m=0.3)
     field = _loosened(firm, 3, np.zeros_like(deposit), none)
     shipped, mixed = _loosened(firm, 3, deposit, trench), _loosened(graded, 3, deposit, trench)
@@ -59,7 +59,7 @@ def test_two_mode_world_means_are_virgin_or_reworked_ground():
     the other, equally often; 1 is the uniform draw over the range, bit for bit."""
     flat = np.zeros((16, 16))
     none = np.zeros((16, 16), bool)
-    still = dataclasses.replace(CFG.material, loosened_std=0.0)
+    still = dataclasses.replace(CFG.material, loosened_std=0.0, loosened_mode_width=1.0)
     two = dataclasses.replace(still, loosened_mode_width=0.2)
     means = np.array([_loosened(two, s, flat, none)[0, 0] for s in range(200)])
     low, high = means <= 0.1, means >= 0.9
