@@ -33,8 +33,9 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--scale", choices=Scale.choices(), default=Scale.SMOKE.value, help="smoke (minutes on a CPU) | paper | large")
     run.add_argument("--seeds", type=_positive, default=None, help="training seeds (default: 5 at paper scale, 1 at smoke)")
     run.add_argument("--device", default="cpu", help="torch device: cpu, or cuda / cuda:N on a machine with a GPU")
-    run.add_argument("--jobs", type=_positive, default=1,
-                     help="processes that train and evaluate independent (group, seed) tasks in parallel")
+    run.add_argument("--jobs", type=_positive, default=None,
+                     help="processes that train and evaluate independent (group, seed) tasks in parallel (default: "
+                          "1 at smoke scale and on a GPU, else one per core, at most one per task and per 3 GiB)")
     run.add_argument("--data", metavar="DIR", type=Path,
                      help="a folder of your stores, one per name the table reads: <panel>.zarr (`pbdata generate minislope "
                           "--panel P`), mpm.zarr, scans.zarr (`pbdata import-scans`); nothing is generated")
@@ -117,7 +118,8 @@ def _run(args: argparse.Namespace) -> int:
     command = "pbbench " + " ".join(args.argv)  # the exact command, for provenance
     try:
         paths = runner.run(args.name, scale=args.scale, seeds=args.seeds, device=args.device,
-                           progress=not args.no_progress, command=command, jobs=args.jobs,
+                           progress=not args.no_progress, command=command,
+                           jobs=args.jobs or runner.default_jobs(args.name, args.scale, args.seeds, args.device, args.ddp),
                            data_dir=args.data, stores=stores, data_seed=args.data_seed, models=args.models, ddp=args.ddp)
     finally:
         if args.ddp:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -69,6 +70,47 @@ JOB_GROUPS = {  # longest first, so the last task is a short one
 }
 
 
+def _names(name: str) -> tuple[str, ...]:
+    """What ``run(name)`` runs: `all` is the MiniSlope set (the MPM tables need the GPU collection and
+    table5 scan data: they run by name)."""
+    return ("signal",) + MINISLOPE_NAMES + FIGURES + ("claims",) if name == "all" else (name,)
+
+
+def _groups(names: Sequence[str]) -> list[str]:
+    """The ``JOB_GROUPS`` that train something ``names`` read."""
+    return [g for g, (members, _) in JOB_GROUPS.items() if set(members) & set(names)]
+
+
+# The largest resident set of `run all --scale paper --jobs 2` on the 2-core CI CPU was 2.5 GB.
+WORKER_MEMORY_BYTES = 3 * 2**30
+
+
+def _usable_cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def _memory_bytes() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):  # no sysconf (Windows): the cores alone decide
+        return None
+
+
+def default_jobs(name: str, scale: str, seeds: int | None = None, device: str = "cpu", ddp: bool = False) -> int:
+    """``--jobs`` when the command line gives none: one process at smoke scale (seconds of work per
+    task, less than spawning a torch process costs), on a GPU, under torchrun and for tables without
+    (group, seed) tasks; otherwise one per usable core, at most one per task and per
+    ``WORKER_MEMORY_BYTES`` of memory. Workers train with one thread each, so a one-process paper
+    run leaves all cores but one idle (`all`: 3.2 h of one core on the CI CPU); the numbers do not
+    depend on the count (tested)."""
+    if scale == "smoke" or device != "cpu" or ddp:
+        return 1
+    tasks = len(_groups(_names(name))) * (seeds if seeds is not None else run_scale(scale).seeds)
+    memory = _memory_bytes()
+    by_memory = max(1, memory // WORKER_MEMORY_BYTES) if memory else tasks
+    return max(1, min(_usable_cores(), tasks, by_memory))
+
+
 def _job(task: tuple) -> tuple[str, int, float]:
     """Worker of ``run --jobs``: compute (and cache) one group's tables for one seed."""
     group, seed, spec = task
@@ -83,7 +125,7 @@ def _parallel(names: Sequence[str], ctx: RunContext, jobs: int) -> dict:
     """Fill the result and checkpoint caches of ``names`` with ``jobs`` processes, one task per
     (group, seed); datasets are generated (or the user's opened and checked) first, here, since a
     store has one writer."""
-    groups = [g for g, (members, _) in JOB_GROUPS.items() if set(members) & set(names)]
+    groups = _groups(names)
     for g in groups:
         for panel in JOB_GROUPS[g][1]:
             ctx.store(panel)
@@ -116,8 +158,7 @@ def run(name: str, scale: str = "smoke", seeds: int | None = None, device: str =
     """
     if ddp and jobs > 1:
         raise RunError("--ddp and --jobs both start processes; pass one (torchrun --nproc-per-node N sets DDP's)")
-    # `all` is the MiniSlope set; the MPM tables need the GPU collection and table5 scan data: they run by name
-    names: Sequence[str] = ("signal",) + MINISLOPE_NAMES + FIGURES + ("claims",) if name == "all" else (name,)
+    names = _names(name)
     if models is not None and name != "table1":
         raise RunError(f"--models applies to table1 only (the other tables score fixed models); drop it for {name}")
     n_seeds = seeds if seeds is not None else run_scale(scale).seeds

@@ -166,6 +166,37 @@ def test_jobs_give_the_same_results_as_a_serial_run(tmp_path):
     assert '"jobs": 2' in parallel.read_text() and '"worker_wall_time_s"' in parallel.read_text()
 
 
+@pytest.mark.parametrize(("cores", "memory_gib", "call", "expected"), [
+    (2, 24, ("all", "paper"), 2),  # the CI CPU: both cores
+    (64, 512, ("all", "paper"), 15),  # no more workers than (group, seed) tasks: 3 groups x 5 seeds
+    (64, 512, ("table3", "paper"), 5),  # one group
+    (64, 512, ("table1", "paper", 2), 2),  # --seeds 2
+    (16, 16, ("all", "paper"), 5),  # 3 GiB a worker
+    (64, 512, ("all", "smoke"), 1),  # smoke: one process
+    (64, 512, ("all", "paper", None, "cuda"), 1),  # one GPU
+    (64, 512, ("all", "paper", None, "cpu", True), 1),  # torchrun ranks
+    (64, 512, ("drift", "paper"), 1),  # no (group, seed) tasks
+    (1, 512, ("all", "paper"), 1),
+])
+def test_default_jobs_use_the_cores_at_paper_scale(monkeypatch, cores, memory_gib, call, expected):
+    """Without --jobs a paper run takes one process per core, bounded by its tasks and memory; smoke,
+    GPU and DDP runs stay in one process."""
+    monkeypatch.setattr(runner, "_usable_cores", lambda: cores)
+    monkeypatch.setattr(runner, "_memory_bytes", lambda: memory_gib * 2**30)
+    assert runner.default_jobs(*call) == expected
+
+
+def test_the_cli_resolves_jobs_only_when_not_given(monkeypatch):
+    """`pbbench run` passes an explicit --jobs through and resolves a missing one with default_jobs."""
+    from pbbench import cli
+    seen = []
+    monkeypatch.setattr(runner, "run", lambda name, **kw: seen.append(kw["jobs"]) or [])
+    monkeypatch.setattr(runner, "default_jobs", lambda *a: 7)
+    assert cli.main(["run", "table3", "--scale", "paper", "--no-progress"]) == 0
+    assert cli.main(["run", "table3", "--scale", "paper", "--jobs", "3", "--no-progress"]) == 0
+    assert seen == [7, 3]
+
+
 def test_cached_results_are_keyed_by_device(tmp_path):
     """Never return a result computed on one device to a run on another ("cuda" and "cuda:0" share)."""
     from pbbench.context import RunContext
