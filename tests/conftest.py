@@ -142,3 +142,27 @@ def dated_segments_store(path: Path) -> Path:
     with Store.create(path, generator="test", config={}, hidden_fields=HIDDEN) as s:
         s.append(eps)
     return path
+
+
+# Key edits of one prediction set ({field: (N, ...) array}) for the bad-key tests of `pbbench score`.
+def swap_first_two(s: dict) -> dict:
+    order = np.arange(len(s["record"]))
+    order[[0, 1]] = order[[1, 0]]
+    return {k: v[order] for k, v in s.items()}
+
+
+def drop_first(s: dict) -> dict:
+    return {k: v[1:] for k, v in s.items()}
+
+
+def repeat_last(s: dict) -> dict:
+    return {k: np.concatenate([v, v[-1:]]) for k, v in s.items()}
+
+
+def foreign_hash_at(row: int):
+    """An edit giving row ``row`` another store's hash."""
+    def edit(s: dict) -> dict:
+        h = s["store_hash"].copy()
+        h[row] = "f" * 64
+        return s | {"store_hash": h}
+    return edit

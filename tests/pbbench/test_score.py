@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import drop_first, foreign_hash_at, repeat_last, swap_first_two
 
 from pbbench import predictions as pr
 from pbbench import runner, score
@@ -85,26 +86,6 @@ def test_two_seeds_make_a_t_interval_and_a_missing_set_is_left_out(bench, tmp_pa
     assert "| **mine** | J1 |" in text and "| Local | J1 |" in text
 
 
-def _shuffle(s):
-    order = np.arange(len(s["record"]))
-    order[[0, 1]] = order[[1, 0]]
-    return {k: v[order] for k, v in s.items()}
-
-
-def _missing(s):
-    return {k: v[1:] for k, v in s.items()}
-
-
-def _duplicate(s):
-    return {k: np.concatenate([v, v[-1:]]) for k, v in s.items()}
-
-
-def _foreign(s):
-    h = s["store_hash"].copy()
-    h[2] = "f" * 64
-    return s | {"store_hash": h}
-
-
 def _unknown(s):
     r = s["record"].copy()
     r[3] = -1
@@ -112,10 +93,10 @@ def _unknown(s):
 
 
 @pytest.mark.parametrize("edit, message", [
-    (_shuffle, r"key \(store {h}, record {r1}\) is out of order at row 0"),
-    (_missing, r"key \(store {h}, record {r0}\) is missing"),
-    (_duplicate, r"key \(store {h}, record {rl}\) appears twice"),
-    (_foreign, r"key \(store ffffffffffffffff, record {r2}\) is of another store"),
+    (swap_first_two, r"key \(store {h}, record {r1}\) is out of order at row 0"),
+    (drop_first, r"key \(store {h}, record {r0}\) is missing"),
+    (repeat_last, r"key \(store {h}, record {rl}\) appears twice"),
+    (foreign_hash_at(2), r"key \(store ffffffffffffffff, record {r2}\) is of another store"),
     (_unknown, r"key \(store {h}, record -1\) is not a target of onestep"),
 ], ids=["shuffled", "missing", "duplicated", "foreign-hash", "not-a-target"])
 def test_bad_keys_are_one_line_errors_naming_the_first_bad_key(bench, tmp_path, edit, message):
@@ -132,7 +113,7 @@ def test_bad_keys_are_one_line_errors_naming_the_first_bad_key(bench, tmp_path, 
 def test_score_cli_exits_2_with_one_line(bench, tmp_path):
     """`pbbench score` on a file with a missing key: one stderr line, exit 2 (docs/predictions.md runs the
     successful commands)."""
-    bad = _rewrite(bench, tmp_path / "bad.npz", _missing)
+    bad = _rewrite(bench, tmp_path / "bad.npz", drop_first)
     env = os.environ | {"PBBENCH_RUNS": str(bench["root"])}
     r = subprocess.run([sys.executable, "-m", "pbbench.cli", "score", "table1", str(bad)], capture_output=True,
                        text=True, env=env)

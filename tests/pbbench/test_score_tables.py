@@ -6,7 +6,15 @@ import csv
 
 import numpy as np
 import pytest
-from conftest import MPM_GROUPS, dated_segments_store, mpm_store
+from conftest import (
+    MPM_GROUPS,
+    dated_segments_store,
+    drop_first,
+    foreign_hash_at,
+    mpm_store,
+    repeat_last,
+    swap_first_two,
+)
 
 from pbbench import predictions as pr
 from pbbench import runner, score
@@ -163,31 +171,11 @@ def test_real_targets_hold_the_real_data_interface(real_run):
                                   np.broadcast_to(a["transform"][:, None], present.shape + (3,))[present])
 
 
-def _shuffle(s):
-    order = np.arange(len(s["record"]))
-    order[[0, 1]] = order[[1, 0]]
-    return {k: v[order] for k, v in s.items()}
-
-
-def _missing(s):
-    return {k: v[1:] for k, v in s.items()}
-
-
-def _duplicate(s):
-    return {k: np.concatenate([v, v[-1:]]) for k, v in s.items()}
-
-
-def _foreign(s):
-    h = s["store_hash"].copy()
-    h[1] = "f" * 64
-    return s | {"store_hash": h}
-
-
 @pytest.mark.parametrize("edit, message", [
-    (_shuffle, r"key \(store {h}, record {r1}\) is out of order at row 0"),
-    (_missing, r"key \(store {h}, record {r0}\) is missing"),
-    (_duplicate, r"key \(store {h}, record {rl}\) appears twice"),
-    (_foreign, r"key \(store ffffffffffffffff, record {r1}\) is of another store"),
+    (swap_first_two, r"key \(store {h}, record {r1}\) is out of order at row 0"),
+    (drop_first, r"key \(store {h}, record {r0}\) is missing"),
+    (repeat_last, r"key \(store {h}, record {rl}\) appears twice"),
+    (foreign_hash_at(1), r"key \(store ffffffffffffffff, record {r1}\) is of another store"),
 ], ids=["shuffled", "missing", "duplicated", "foreign-hash"])
 @pytest.mark.parametrize("run, table, name", [("mpm_run", "table4", "mpm"), ("real_run", "table5", "real")])
 def test_bad_keys_of_the_new_sets_name_the_first_bad_key(request, tmp_path, run, table, name, edit, message):
