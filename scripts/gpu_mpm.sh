@@ -11,15 +11,18 @@
 #                                $PB_PERF_SCENES (default "1 8") with $PB_SCOOPS scoops per scene
 #   scripts/gpu_mpm.sh repose    install; the repose check at paper pile size (rule mu per group,
 #                                and the $PB_REPOSE_MU sweep for 1400), JSON lines under $OUT
+#   scripts/gpu_mpm.sh profile   install; scripts/mpm_profile.py for each of $PB_PROFILE_SCENES (default
+#                                "8 16 32"): round time, scene-steps/s, GPU-busy share and the heaviest
+#                                kernels of one lockstep step, profile.jsonl under $OUT
 #
 # Environment (defaults): PB_CALL_S (590: the call's limit, pass timeout_s=600), PB_PACK_S (60: kept
 # for validate + pack), PB_SCENES (8; a store being resumed keeps its own), PB_SCALE (paper),
 # PB_COMMIT (the commit the tree was copied from: provenance, since the copy has no .git),
-# PB_GPU_DIR (runs/gpu: stage/, site/, warp-cache/ and mpm/, the store this machine grows, all
+# PB_GPU_DIR (/tmp/pbgpu: stage/, site/, warp-cache/ and mpm/, the store this machine grows, all
 # kept between calls of a lease), PB_STAGE, PB_SITE, PB_WORK. Files under $OUT:
 # at most 8 (the pieces, the manifest, info.txt, generate.log, gpu.log).
 set -euo pipefail
-MODE=${1:?usage: scripts/gpu_mpm.sh stage|collect|perf|repose}
+MODE=${1:?usage: scripts/gpu_mpm.sh stage|collect|perf|repose|profile}
 T0=$(date +%s)
 source "$(dirname "$0")/gpu_env.sh"
 cd "$REPO"
@@ -100,6 +103,18 @@ perf() {
   done
 }
 
+profile() {
+  install_wheels warp newton zarr
+  local left=$((CALL_S - $(elapsed) - 10))
+  log "mpm_profile.py --scenes ${PB_PROFILE_SCENES:-8 16 32} --rounds ${PB_ROUNDS:-40} (limit ${left}s)"
+  set +e
+  timeout "$left" "$PY" "$REPO/scripts/mpm_profile.py" --scale "$SCALE" --scenes ${PB_PROFILE_SCENES:-8 16 32} \
+    --rounds "${PB_ROUNDS:-40}" --out "$OUT/profile.jsonl" > /dev/null 2> "$OUT/profile.err"
+  log "profile exited $?"
+  set -e
+  if [ ! -s "$OUT/profile.err" ]; then rm -f "$OUT/profile.err"; fi
+}
+
 repose() {
   install_wheels warp newton zarr
   local left=$((CALL_S - $(elapsed) - 10))
@@ -130,6 +145,7 @@ case "$MODE" in
   collect) collect ;;
   perf) perf ;;
   repose) repose ;;
-  *) echo "usage: scripts/gpu_mpm.sh stage|collect|perf|repose" >&2; exit 2 ;;
+  profile) profile ;;
+  *) echo "usage: scripts/gpu_mpm.sh stage|collect|perf|repose|profile" >&2; exit 2 ;;
 esac
 log "done ($MODE)"

@@ -6,8 +6,9 @@
 #
 #   scripts/gpu_tables.sh        run (or continue) `pbbench run all`, pack leaderboards + timings
 #
-# Environment (defaults): PB_CALL_S (590), PB_JOBS (1: processes sharing the GPU, `--jobs`),
-# PB_RUNS (runs/, pbbench's default: data, checkpoints and cached results; a later call of the
+# Environment (defaults): PB_CALL_S (590), PB_JOBS (1: processes sharing the GPU, `--jobs`), PB_PERF (1:
+# first `pbbench perf train` and `pbbench perf minislope --device cuda`, perf-*.json under $OUT),
+# PB_RUNS ($PB_GPU_DIR/runs, outside the copied checkout: data, checkpoints and cached results; a later call of the
 # lease finds them and continues), PB_COMMIT (the commit the tree was copied from). A run cut by the call's
 # limit is continued by calling again while the machine is warm; each call's wall time is in
 # gpu.log. Compare with the CPU leaderboards here: scripts/compare_leaderboards.py.
@@ -17,10 +18,20 @@ LOG_NAME=gpu.log
 source "$(dirname "$0")/gpu_env.sh"
 cd "$REPO"
 CALL_S=${PB_CALL_S:-590}
-export PBBENCH_RUNS=${PB_RUNS:-$REPO/runs}
+export PBBENCH_RUNS=${PB_RUNS:-$GPU_DIR/runs}
 install_wheels zarr
 "$PY" -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available(), torch.cuda.get_device_name(0))" \
   | tee -a "$OUT/gpu.log"
+if [ "${PB_PERF:-1}" = 1 ]; then  # training samples/s per model (CPU and CUDA), the relaxation against its copy ceiling
+  for target in train minislope; do
+    set +e
+    timeout 180 "$PY" -m pbbench.cli perf "$target" --json $([ "$target" = minislope ] && echo --device cuda) \
+      > "$OUT/perf-$target.json" 2> "$OUT/perf-$target.err"
+    log "pbbench perf $target exited $?"
+    set -e
+    if [ ! -s "$OUT/perf-$target.err" ]; then rm -f "$OUT/perf-$target.err"; fi
+  done
+fi
 left=$((CALL_S - $(elapsed) - 30))
 log "pbbench run all --scale paper --device cuda --jobs ${PB_JOBS:-1} (limit ${left}s) on $(gpu_name)"
 set +e
