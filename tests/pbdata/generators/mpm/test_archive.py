@@ -126,6 +126,29 @@ def test_every_committed_partial_archive_validates(tmp_path):
         assert Store.open(dest / m["store"]).content_hash == m["summary"]["content_hash"]
 
 
+def test_the_newest_committed_partial_archive_resumes_under_this_code(tmp_path):
+    """Every segment checkpoint of the newest data/mpm-partial-wNN loads under this code's physics
+    version (what the next GPU window continues from): a physics change that strands them fails here."""
+    from pbdata.generators.mpm import collect
+    from pbdata.generators.mpm.config import config_for_scale
+
+    sidecar = archive.latest(REPO / "data")
+    if sidecar is None:
+        pytest.skip("no partial MPM collection committed under data/ yet (it is made on a GPU, docs/mpm.md)")
+    m = json.loads(Path(sidecar).read_text())
+    dest = tmp_path / "x"
+    archive.unpack(archive.check_committed(sidecar), dest)
+    stored = Store.open(dest / m["store"]).config
+    cfg = dataclasses.replace(config_for_scale(stored["scale"], stored["seed"]),
+                              scenes_per_batch=stored["scenes_per_batch"])
+    assert cfg.to_dict() == stored
+    ckpts = sorted(dest.glob(m["store"] + ".units/unit-*/segment-*.pkl"))
+    assert len(ckpts) == len([c for c in m["checkpoints"] if c.endswith(".pkl")]) > 0
+    for path in ckpts:
+        saved = collect._load_checkpoint(path, cfg, int(path.stem.split("-")[1]))
+        assert saved["records"] or saved["scene"] is not None
+
+
 # ------------------------------------------------------------------ Newton on CPU
 @pytest.mark.slow
 def test_budget_stopped_segment_travels_and_resumes_elsewhere(tmp_path, monkeypatch):

@@ -104,3 +104,54 @@ def test_mpm_time_budget_fits_only_what_ends_in_time():
     b = TimeBudget(time.monotonic() + 100.0, safety=1.25, reserve_s=10.0)
     assert b.fits(None) and b.fits(60.0) and not b.fits(80.0)
     assert 99.0 < b.left_s() <= 100.0
+
+
+def test_scoop_clock_plans_with_the_rounds_scoops_took_not_their_bound(tmp_path):
+    """The clock predicts a scoop from the most rounds a finished scoop took (capped by the bound)
+    and the measured round time; it keeps what it saw in the units folder for the next window,
+    and another device's round time is not used."""
+    from pbdata.generators.mpm.collect import ScoopClock
+
+    c = ScoopClock(device="NVIDIA H200")
+    assert c.scoop_s(4000, None) is None  # nothing timed: no estimate (the budget lets it start)
+    assert c.scoop_s(4000, 0.1) == pytest.approx(400.0)  # nothing measured: the bound at the batch's round time
+    c.add(1466 + 120, wall_s=100.0)
+    c.add(1300 + 120)  # a resumed segment's record: steps, no wall time
+    assert c.round_steps == [1586, 1420] and c.round_s == pytest.approx(100.0 / 1586)
+    assert c.scoop_s(4000, 0.5) == pytest.approx(1586 * 100.0 / 1586)
+    assert c.scoop_s(1000, 0.5) == pytest.approx(1000 * 100.0 / 1586)  # never more rounds than the bound
+    c.save(tmp_path)
+    same = ScoopClock.load(tmp_path, "NVIDIA H200")
+    other = ScoopClock.load(tmp_path, "NVIDIA H100 80GB HBM3")
+    assert same.to_dict() == c.to_dict()
+    assert other.round_steps == c.round_steps and other.round_s is None
+    assert ScoopClock.load(tmp_path / "none", "x").to_dict() == {"round_steps": [], "round_s": None, "device": "x"}
+    (tmp_path / "scoop-clock.json").write_text("{not json")
+    assert ScoopClock.load(tmp_path, "NVIDIA H200").round_steps == []
+    for _ in range(ScoopClock.KEEP + 5):
+        c.add(10, wall_s=1.0)
+    assert len(c.round_steps) == ScoopClock.KEEP
+
+
+def test_a_scoop_that_fits_by_its_measured_length_starts(monkeypatch):
+    """With 300 s left, a scoop bounded at 4,000 rounds of 66 ms (330 s with the safety factor) would be
+    refused by its bound, but scoops here took at most 1,586 rounds (131 s): it starts. One that would
+    not end even at its measured length is refused."""
+    import types
+
+    from pbdata.generators.mpm import collect
+    from pbdata.generators.mpm.config import config_for_scale
+
+    now = [0.0]
+    monkeypatch.setattr(collect, "time", types.SimpleNamespace(monotonic=lambda: now[0], perf_counter=time.perf_counter))
+    cfg = config_for_scale("paper")
+    batch = types.SimpleNamespace(step_wall_s=0.066, dt=cfg.solver.dt_s)
+    bar = types.SimpleNamespace(set_postfix=lambda **kw: None, update=lambda n: None)
+    clock = collect.ScoopClock(device="gpu")
+    hooks = collect._hooks(cfg, 0, batch, None, None, collect.TimeBudget(300.0), clock, None, bar, {})
+    assert not hooks.may_scoop(lambda: 4000)  # nothing measured: the bound decides
+    clock.add(1586)
+    assert hooks.may_scoop(lambda: 4000)
+    now[0] = 200.0  # 100 s left: 1,586 x 66 ms x 1.25 + 10 s does not end in time
+    assert not hooks.may_scoop(lambda: 4000)
+    assert collect._hooks(cfg, 0, batch, None, None, None, clock, None, bar, {}).may_scoop(lambda: 10**9)
