@@ -115,8 +115,8 @@ def pack(store_path: str | Path, out_dir: str | Path, window: int, piece_mib: fl
         pieces.append({"file": piece.name, "bytes": piece.stat().st_size, "sha256": sha256_of(piece)})
     manifest = {"name": name, "window": window, "archive": f"{name}.tar.gz", "bytes": len(blob),
                 "sha256": hashlib.sha256(blob).hexdigest(), "pieces": pieces, "store": store_path.name,
-                "summary": store_summary(store_path), "checkpoints": sorted(n for _, n in members
-                                                                           if n.startswith(units_prefix)),
+                "summary": store_summary(store_path),
+                "checkpoints": sorted(n for _, n in members if n.startswith(units_prefix) and n.endswith(".pkl")),
                 "dropped_checkpoints": dropped, **(extra or {})}
     (out_dir / f"{name}.json").write_text(json.dumps(manifest, indent=2, sort_keys=True, default=str) + "\n")
     return manifest
