@@ -7,7 +7,8 @@
 #   scripts/gpu_tables.sh        run (or continue) `pbbench run all`, pack leaderboards + timings
 #
 # Environment (defaults): PB_CALL_S (590), PB_JOBS (1: processes sharing the GPU, `--jobs`), PB_PERF (1:
-# first `pbbench perf train` and `pbbench perf minislope --device cuda`, perf-*.json under $OUT),
+# first `pbbench perf train` and `pbbench perf minislope --device cuda`, perf-*.json under $OUT), PB_RUN_ALL
+# (1; 0 stops after the perf runs),
 # PB_RUNS ($PB_GPU_DIR/runs, outside the copied checkout: data, checkpoints and cached results; a later call of the
 # lease finds them and continues), PB_COMMIT (the commit the tree was copied from). A run cut by the call's
 # limit is continued by calling again while the machine is warm; each call's wall time is in
@@ -32,6 +33,7 @@ if [ "${PB_PERF:-1}" = 1 ]; then  # training samples/s per model (CPU and CUDA),
     if [ ! -s "$OUT/perf-$target.err" ]; then rm -f "$OUT/perf-$target.err"; fi
   done
 fi
+if [ "${PB_RUN_ALL:-1}" = 0 ]; then log "PB_RUN_ALL=0: perf only"; exit 0; fi
 left=$((CALL_S - $(elapsed) - 30))
 log "pbbench run all --scale paper --device cuda --jobs ${PB_JOBS:-1} (limit ${left}s) on $(gpu_name)"
 set +e
