@@ -6,6 +6,14 @@ cached prior; PileBelief's cached parameter-free reads; dense/sparse alternating
 three (rollout exposure), and converts the rates into the wall time of the paper's schedule
 on the ablation panel (1280 training transitions): 35 local epochs, then 50 + 18 epochs per
 history model.
+
+Each update's floating-point work is counted once by ``torch.utils.flop_counter.FlopCounterMode``
+(convolutions, matmuls and bmm of the forward and backward pass, 2 FLOP per multiply-add;
+elementwise ops, reductions and the optimiser are not counted), so samples/s converts into
+achieved GFLOP/s. The ceiling it is compared against is measured in the same run
+(``conv_ceiling``): the local prior's four 3x3 convolutions at the same shapes, forward and
+backward in a tight loop with nothing else, beside a square fp32 matmul (the arithmetic the
+core can do at all).
 """
 
 from __future__ import annotations
@@ -17,8 +25,12 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
 
+from pbbench.features import A, L
 from pbbench.models import HISTORY_MODELS, MODELS
+from pbbench.models.layers import channels_last
 from pbbench.models.synthetic import random_batch
 from pbbench.train.config import TrainConfig, seeded_model
 from pbbench.train.data import TensorData
@@ -47,8 +59,60 @@ def _rate(step: Callable[[], None], samples: int, seconds: float, device: str) -
     return samples * n / (time.perf_counter() - t0), samples * n / max(time.process_time() - c0, 1e-9)
 
 
+def step_flops(step: Callable[[], object]) -> float:
+    """Floating-point operations of one call of ``step`` (``FlopCounterMode``: convolutions, matmuls,
+    bmm, forward and backward; the call runs for real, so an update step updates)."""
+    with FlopCounterMode(display=False) as counter:
+        step()
+    return float(counter.get_total_flops())
+
+
+def conv_ceiling(device: str, seconds: float, batch_size: int = 64, width: int = 24,
+                 matmul_size: int = 512) -> dict[str, float]:
+    """GFLOP/s this device reaches on the training's arithmetic with nothing else in the loop.
+
+    ``conv``: the local prior's convolutions (5 -> width -> width -> width -> 1, 3x3, padding 1,
+    channels last) on (batch_size, 5, 33, 25), forward and backward (input without gradient, as
+    in training), no activations, loss or optimiser; ``matmul``: (n, n) @ (n, n) fp32.
+    """
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        convs = channels_last(nn.Sequential(*(nn.Conv2d(i, o, 3, padding=1) for i, o in
+                                              ((5, width), (width, width), (width, width), (width, 1))))).to(device)
+        x = torch.randn(batch_size, 5, A, L, device=device).contiguous(memory_format=torch.channels_last)
+        a, b = (torch.randn(matmul_size, matmul_size, device=device) for _ in range(2))
+
+    def conv_step() -> None:
+        convs(x).sum().backward()
+
+    out = {}
+    for name, step in (("conv", conv_step), ("matmul", lambda: a @ b)):
+        flops = step_flops(step)
+        for _ in range(2):
+            step()
+        sync()
+        n, t0 = 0, time.perf_counter()
+        while n < 3 or time.perf_counter() - t0 < seconds:
+            step()
+            n += 1
+        sync()
+        out[name] = flops * n / (time.perf_counter() - t0) / 1e9
+    return out
+
+
+def _put(out: dict, device: str, ceiling_gflop_per_s: float, name: str, stage: str, wall: float, cpu: float,
+         flop_per_sample: float) -> None:
+    """Write one stage's rates, FLOP per sample, achieved GFLOP/s and its share of the conv ceiling."""
+    key = f"{device}/{name}/{stage}"
+    out[f"{key}_samples_per_s"], out[f"{key}_samples_per_cpu_s"] = float(wall), float(cpu)
+    out[f"{key}_mflop_per_sample"] = float(flop_per_sample) / 1e6
+    out[f"{key}_gflop_per_s"] = float(flop_per_sample * wall) / 1e9
+    out[f"{key}_of_conv_ceiling"] = out[f"{key}_gflop_per_s"] / ceiling_gflop_per_s
+
+
 def _history_rates(model, data, cfg, seconds: float, device: str) -> tuple[np.ndarray, np.ndarray]:
-    """(wall, cpu) samples/s of stage-two and stage-three updates of a history model on ``data``."""
+    """(wall, cpu, FLOP per sample) of stage-two and stage-three updates of a history model on ``data``."""
     model.freeze_prior()
     model.train()
     cache = FrozenCache(model, data)
@@ -67,8 +131,8 @@ def _history_rates(model, data, cfg, seconds: float, device: str) -> tuple[np.nd
         model.set_read_mode("sparse")
         rollout_step(model, batch, opt, cfg, cache.local_rows(idx), cache.local_rows(idx, last=True))
 
-    return (np.array(_rate(stage_two, len(data), seconds, device)),
-            np.array(_rate(stage_three, len(data), seconds, device)))
+    return tuple(np.array([*_rate(step, len(data), seconds, device), step_flops(step) / len(data)])
+                 for step in (stage_two, stage_three))
 
 
 def measure_train_speed(models: Sequence[str] = tuple(MODELS), seconds: float = 2.0,
@@ -82,6 +146,9 @@ def measure_train_speed(models: Sequence[str] = tuple(MODELS), seconds: float = 
 
     Keys: ``<device>/<model>/<stage>_samples_per_s`` (wall clock) and ``..._per_cpu_s``
     (process CPU time) with stage ``local`` | ``residual`` | ``rollout``;
+    ``..._mflop_per_sample`` (``step_flops`` of one update / its samples), ``..._gflop_per_s``
+    (achieved, wall clock) and ``..._of_conv_ceiling`` (that over ``<device>/ceiling/conv_gflop_per_s``,
+    ``conv_ceiling`` measured in this run, beside ``<device>/ceiling/matmul_gflop_per_s``);
     ``<device>/paper_train_estimate_s`` and ``..._cpu_s`` (35 local epochs + 50 + 18 epochs
     per history model over ``train_records``) beside ``paper_train_limit_s`` (900 s).
     """
@@ -94,21 +161,25 @@ def measure_train_speed(models: Sequence[str] = tuple(MODELS), seconds: float = 
     try:
         for device in devices:
             cfg_d = TrainConfig(device=device)
+            ceiling = conv_ceiling(device, seconds, cfg.batch_size)
+            out[f"{device}/ceiling/conv_gflop_per_s"] = ceiling["conv"]
+            out[f"{device}/ceiling/matmul_gflop_per_s"] = ceiling["matmul"]
+            put = functools.partial(_put, out, device, ceiling["conv"])
+
             local = seeded_model("local", cfg_d).train()
             big = {k: v.to(device) for k, v in random_batch(cfg.batch_size, seed=0).items()}
             opt = adamw(local.prior.parameters(), cfg.local_lr, cfg)
-            wall, cpu = _rate(functools.partial(local_step, local, big, opt, cfg), cfg.batch_size, seconds, device)
-            out[f"{device}/local/local_samples_per_s"] = wall
-            out[f"{device}/local/local_samples_per_cpu_s"] = cpu
+            step = functools.partial(local_step, local, big, opt, cfg)
+            wall, cpu = _rate(step, cfg.batch_size, seconds, device)
+            put("local", "local", wall, cpu, step_flops(step) / cfg.batch_size)
             total = cfg.local_epochs * train_records / np.array([wall, cpu])
             data = TensorData({k: v.to(device) for k, v in random_batch(batch_size, seed=1).items()})
             for name in (m for m in models if m in HISTORY_MODELS):
                 model = seeded_model(name, cfg_d, local.prior)
                 r2, r3 = _history_rates(model, data, cfg, seconds, device)
                 for stage, r in (("residual", r2), ("rollout", r3)):
-                    out[f"{device}/{name}/{stage}_samples_per_s"] = float(r[0])
-                    out[f"{device}/{name}/{stage}_samples_per_cpu_s"] = float(r[1])
-                total = total + train_records * (cfg.residual_epochs / r2 + cfg.rollout_epochs / r3)
+                    put(name, stage, *r)
+                total = total + train_records * (cfg.residual_epochs / r2[:2] + cfg.rollout_epochs / r3[:2])
             out[f"{device}/paper_train_estimate_s"] = float(total[0])
             out[f"{device}/paper_train_estimate_cpu_s"] = float(total[1])
         out["paper_train_limit_s"] = PAPER_LIMIT_S
