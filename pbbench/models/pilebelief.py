@@ -126,6 +126,16 @@ class PileBelief(HistoryModel):
 
     def _write_memory(self, memory: Mapping[str, torch.Tensor], event: Event,
                       event_count: torch.Tensor) -> dict[str, torch.Tensor]:
+        mem, tiles = self._write_static(memory, event)
+        if self.cell is not None:
+            mem["state"] = self._update_state(memory["state"], self._tile_input(*tiles), tiles[-1], event.present)
+        return mem
+
+    def _write_static(self, memory: Mapping[str, torch.Tensor],
+                      event: Event) -> tuple[dict[str, torch.Tensor], tuple[torch.Tensor, ...] | None]:
+        """The parameter-free part of a write: the FIFOs after ``event`` and, for the recursive variant,
+        its tile evidence (mean and mean |dH| / 0.08, support fraction (B, 3, T, T), response features
+        (B, 4), tile support (B, 1, T, T) bool; ``_tile_input`` stacks them)."""
         p = event.present
         dH, sup = world_grid.register(event.deformation_m[:, None], event.valid, event.transform)  # (B, 1, W, W)
         # per-tile sums kept beside the map so the TopK reader never scans the whole world
@@ -139,28 +149,31 @@ class PileBelief(HistoryModel):
             "responses": fifo_push(memory["responses"], event.outcome[:, None], p),
             "responses_measured": fifo_push(memory["responses_measured"], event.outcome_measured[:, None], p),
         }
-        if self.cell is not None:
-            x, tile_sup = self._tile_features(dH, count, event)
-            h = memory["state"]
-            if self.config.memory == "spatial":
-                update = tile_sup & p[:, None, None, None]  # (B, 1, T, T): updates restricted to supported tiles
-                mem["state"] = torch.where(update, self.cell(x, h), h)
-            else:  # one summary of the event: its tile features averaged over supported tiles
-                n = tile_sup.flatten(1).sum(1, keepdim=True).clamp_min(1)  # (B, 1)
-                pooled = (x * tile_sup).flatten(2).sum(2) / n  # (B, 7)
-                mem["state"] = torch.where((p & tile_sup.flatten(1).any(1))[:, None], self.cell(pooled, h), h)
-            self.recurrent_updates += 1
-        return mem
+        return mem, (None if self.cell is None else self._tile_features(dH, count, event))
+
+    def _update_state(self, h: torch.Tensor, x: torch.Tensor, tile_sup: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        """One recurrent update of state ``h`` with tile features x (B, 7, T, T) where supported and present."""
+        self.recurrent_updates += 1
+        if self.config.memory == "spatial":
+            update = tile_sup & p[:, None, None, None]  # (B, 1, T, T): updates restricted to supported tiles
+            return torch.where(update, self.cell(x, h), h)
+        # one summary of the event: its tile features averaged over supported tiles
+        n = tile_sup.flatten(1).sum(1, keepdim=True).clamp_min(1)  # (B, 1)
+        pooled = (x * tile_sup).flatten(2).sum(2) / n  # (B, 7)
+        return torch.where((p & tile_sup.flatten(1).any(1))[:, None], self.cell(pooled, h), h)
 
     @staticmethod
-    def _tile_features(dH: torch.Tensor, count: torch.Tensor, event: Event) -> tuple[torch.Tensor, torch.Tensor]:
-        """Event evidence on the tile grid: (B, 7, T, T) features and (B, 1, T, T) support."""
+    def _tile_features(dH: torch.Tensor, count: torch.Tensor, event: Event) -> tuple[torch.Tensor, ...]:
+        """Event evidence on the tile grid: maps (B, 3, T, T), response features (B, 4) and support (B, 1, T, T)."""
         mean = world_grid.tile_pool(dH) / count.clamp_min(1) / DELTA_SCALE_M
         mean_abs = world_grid.tile_pool(dH.abs()) / count.clamp_min(1) / DELTA_SCALE_M
         frac = count / world_grid.TILE_CELLS**2
-        tile_sup = count > 0
-        resp = response_features(event.outcome, event.outcome_measured)[:, :, None, None] * tile_sup  # (B, 4, T, T)
-        return torch.cat([mean, mean_abs, frac, resp], 1), tile_sup
+        return torch.cat([mean, mean_abs, frac], 1), response_features(event.outcome, event.outcome_measured), count > 0
+
+    @staticmethod
+    def _tile_input(maps: torch.Tensor, resp: torch.Tensor, tile_sup: torch.Tensor) -> torch.Tensor:
+        """The ConvGRU input (B, 7, T, T): the tile maps and the responses on supported tiles."""
+        return torch.cat([maps, resp[:, :, None, None] * tile_sup], 1)
 
     # ---- read
     def read_tiles(self, belief: Belief) -> torch.Tensor | None:
@@ -178,6 +191,10 @@ class PileBelief(HistoryModel):
     def has_static_reads(self) -> bool:
         return self.cell is None
 
+    @property
+    def has_event_reads(self) -> bool:
+        return self.cell is not None
+
     def static_reads(self, obs: Obs, belief: Belief) -> dict[str, torch.Tensor] | None:
         """Evidence E / 0.08 m (B, E, A, L), response features (B, 12) and has_history (B,);
         None for the recursive variant (its state is learned)."""
@@ -187,21 +204,54 @@ class PileBelief(HistoryModel):
         return {"evidence": self.evidence(belief, obs.transform) / DELTA_SCALE_M, "responses": q.flatten(1),
                 "has_history": self.has_history(belief)}
 
+    def event_reads(self, obs: Obs, events: list[Event]) -> dict[str, torch.Tensor] | None:
+        """The recursive variant's parameter-free work on measured ``events`` (K of them), computed once:
+        ``static_reads``'s keys for the belief after them, plus each event's tile evidence for the
+        ConvGRU: ``event_maps`` (B, K, 3, T, T), ``event_responses`` (B, K, 4), ``event_support``
+        (B, K, 1, T, T) bool and ``event_present`` (B, K) bool. ``_encode_reads`` runs the state on
+        them with the same operations as a write. None for the non-recursive variant."""
+        if self.cell is None:
+            return None
+        B, device = obs.height_m.shape[0], obs.height_m.device
+        memory = {k: v for k, v in self._init_memory(B, device).items() if k != "state"}
+        count = torch.zeros(B, dtype=torch.int64, device=device)
+        tiles = []
+        for event in events:
+            memory, t = self._write_static(memory, event)
+            tiles.append(t)
+            count = count + event.present.long()
+        belief = Belief(count, torch.zeros_like(count), memory)
+        q = response_features(memory["responses"], memory["responses_measured"])  # (B, 3, 4)
+        return {"evidence": self.evidence(belief, obs.transform) / DELTA_SCALE_M, "responses": q.flatten(1),
+                "has_history": self.has_history(belief),
+                **{f"event_{k}": torch.stack([t[j] for t in tiles], 1)
+                   for j, k in enumerate(("maps", "responses", "support"))},
+                "event_present": torch.stack([e.present for e in events], 1)}
+
     def _encode_reads(self, reads: Mapping[str, torch.Tensor], obs: Obs, action: torch.Tensor,
                       local: LocalOutput) -> tuple[torch.Tensor, torch.Tensor]:
         x = reads["evidence"]  # (B, E [+ S], A, L)
+        if "event_maps" in reads:  # cached ``event_reads``: the recurrent state from their tile evidence
+            B = x.shape[0]
+            h = self._init_memory(B, x.device)["state"]
+            for k in range(reads["event_maps"].shape[1]):
+                sup = reads["event_support"][:, k]
+                h = self._update_state(h, self._tile_input(reads["event_maps"][:, k], reads["event_responses"][:, k], sup),
+                                       sup, reads["event_present"][:, k])
+            x = torch.cat([x, self._read_state(h, obs)], 1)
         z_map = conv_nhwc(self.spatial_cnn, x.permute(0, 2, 3, 1).contiguous())  # (B, A, L, 24)
         return z_map, self.response_mlp(reads["responses"])  # (B, A, L, 24), (B, 24)
+
+    def _read_state(self, state: torch.Tensor, obs: Obs) -> torch.Tensor:
+        """The recursive state at the crop: (B, S, A, L)."""
+        if self.config.memory == "spatial":
+            return world_grid.resample(state, obs.transform)  # (B, S, A, L)
+        return state[:, :, None, None].expand(-1, -1, *obs.height_m.shape[1:])  # broadcast over the crop
 
     def _evidence(self, obs: Obs, action: torch.Tensor, belief: Belief,
                   local: LocalOutput) -> tuple[torch.Tensor, torch.Tensor]:
         if self.cell is None:
             return self._encode_reads(self.static_reads(obs, belief), obs, action, local)
         q = response_features(belief.memory["responses"], belief.memory["responses_measured"])
-        state = belief.memory["state"]
-        if self.config.memory == "spatial":
-            state = world_grid.resample(state, obs.transform)  # (B, S, A, L)
-        else:
-            state = state[:, :, None, None].expand(-1, -1, *obs.height_m.shape[1:])  # broadcast over the crop
-        x = torch.cat([self.evidence(belief, obs.transform) / DELTA_SCALE_M, state], 1)
+        x = torch.cat([self.evidence(belief, obs.transform) / DELTA_SCALE_M, self._read_state(belief.memory["state"], obs)], 1)
         return self._encode_reads({"evidence": x, "responses": q.flatten(1)}, obs, action, local)

@@ -171,6 +171,17 @@ class WorldModel(nn.Module):
         """Whether ``static_reads`` returns tensors (reads without parameters)."""
         return False
 
+    @property
+    def has_event_reads(self) -> bool:
+        """Whether ``event_reads`` returns tensors (the parameter-free part of learned writes)."""
+        return False
+
+    def event_reads(self, obs: Obs, events: list[Event]) -> dict[str, torch.Tensor] | None:
+        """Like ``static_reads`` for a model whose writes have parameters: the reads and the
+        parameter-free per-event work of writing measured ``events``, which ``_encode_reads``
+        completes; None when the model has none. Training caches them per record."""
+        return None
+
     def static_reads(self, obs: Obs, belief: Belief) -> dict[str, torch.Tensor] | None:
         """Parameter-free reads of ``belief`` for queries at ``obs.transform`` (with key
         ``has_history`` (B,)), or None when reading involves parameters. Training caches

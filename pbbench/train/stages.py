@@ -9,8 +9,9 @@
 
 Weight decay 1e-4, gradient-norm clip 5, identical budgets for every history model (the
 ``TrainConfig`` defaults); the loss is ``losses.loss_terms``. While the prior is frozen its
-outputs, and PileBelief's parameter-free evidence reads of measured histories, are computed
-once per record and reused every epoch (``FrozenCache``). ``train_models`` runs the stages for
+outputs, and PileBelief's parameter-free evidence reads of measured histories (for the recursive
+variant also the parameter-free part of every write: registration and tile evidence, so stage
+two runs only its ConvGRU), are computed once per record and reused every epoch (``FrozenCache``). ``train_models`` runs the stages for
 a config; ``load_or_train`` reuses their checkpoints when the same data and config made them.
 With ``TrainConfig.ddp_world_size`` > 1 each stage runs in that many processes (``ddp.Shard``):
 each rank holds its own shard of the records (``ddp.owners``), draws the same global batches as
@@ -52,7 +53,9 @@ class FrozenCache:
 
     ``local``: LocalOutput fields (N, ...) of each target; ``last_local``: of each target's
     latest history event (rollout stage); ``reads[mode]``: the model's ``static_reads`` of
-    the measured history for read mode "dense" / "sparse".
+    the measured history for read mode "dense" / "sparse", or for a model with learned writes
+    (the recursive PileBelief) its ``event_reads``: the parameter-free part of every write, so
+    stage two runs only the recurrent cell on them.
     """
 
     def __init__(self, model: WorldModel, data: TensorData, chunk: int = 128, reads: bool = True):
@@ -71,12 +74,21 @@ class FrozenCache:
                     for m in ("dense", "sparse"):
                         model.set_read_mode(m)
                         parts[m].append(model.static_reads(obs, belief))
+                elif reads and model.has_event_reads:
+                    events = events_from_batch(batch)
+                    for m in ("dense", "sparse"):
+                        model.set_read_mode(m)
+                        # the per-event tiles do not depend on the read mode: kept once, for both
+                        r = model.event_reads(obs, events)
+                        parts[m].append(r if m == "dense" else {k: v for k, v in r.items() if not k.startswith("event_")})
         model.set_read_mode(mode)
         self.local = {f: torch.cat([getattr(p, f) for p in parts["local"]]) for f in LocalOutput._fields}
         self.last_local = {f: torch.cat([getattr(p, f) for p in parts["last_local"]]) for f in LocalOutput._fields}
         for m in ("dense", "sparse"):
             if parts[m] and parts[m][0] is not None:
                 self.reads[m] = {k: torch.cat([p[k] for p in parts[m]]) for k in parts[m][0]}
+        if "dense" in self.reads:  # shared, not copied (recursive models' per-event tiles)
+            self.reads["sparse"] |= {k: v for k, v in self.reads["dense"].items() if k.startswith("event_")}
 
     @staticmethod
     def _take(d: Mapping[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -101,6 +101,34 @@ def test_cached_reads_give_the_same_update(data, trained_local):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.parametrize("memory", ["spatial", "global"])
+def test_cached_event_reads_of_the_recursive_model_give_the_identical_update(memory, data, trained_local):
+    """A recursive PileBelief's stage-two update from cached per-event tiles equals, bit for bit, the
+    one that writes every event again (the same prior outputs in both)."""
+    local, _ = trained_local
+    cfg = TrainConfig()
+    model = build_model("pilebelief", local.prior, {"recursive": True, "raw_events": 1, "memory": memory})
+    model.freeze_prior()
+    cache = FrozenCache(model, data)
+    assert set(cache.reads["sparse"]) >= {"evidence", "event_maps", "event_support", "event_present"}
+    assert cache.reads["sparse"]["event_maps"] is cache.reads["dense"]["event_maps"]  # kept once
+    idx = torch.arange(16)
+    results = []
+    for mode in ("dense", "sparse"):
+        for cached in (False, True):
+            torch.manual_seed(0)
+            m = build_model("pilebelief", local.prior, {"recursive": True, "raw_events": 1, "memory": memory})
+            m.freeze_prior()
+            m.set_read_mode(mode)
+            opt = torch.optim.AdamW(m.residual_parameters(), lr=1e-3)
+            terms = residual_step(m, data.rows(idx), opt, cfg, cache.local_rows(idx),
+                                  cache.read_rows(idx, mode) if cached else None)
+            results.append((terms, [p.detach().clone() for p in m.residual_parameters()], m.recurrent_updates))
+    for (t0, p0, n0), (t1, p1, n1) in (results[:2], results[2:]):
+        assert t0 == t1 and n0 == n1 > 0
+        assert all(torch.equal(a, b) for a, b in zip(p0, p1))
+
+
 def test_rollout_exposure_replaces_only_the_latest_event(data, trained_local):
     """exposed_events swaps each row's latest event for the detached prediction, earlier ones stay."""
     local, _ = trained_local
