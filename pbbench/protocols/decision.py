@@ -7,6 +7,8 @@ evaluated here on the validation states; candidates of a state read one pre-acti
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import torch
 
@@ -38,12 +40,37 @@ def _features(model, view: TransitionView, device: str, intervene=None):
     return feats, b["candidate_outcome"].float()
 
 
+_HEADS: dict[str, DecisionHead] = {}
+"""Heads fitted in this process by ``_head_key``: table1 and fig-decision fit one head per (model,
+seed) from the same features; the second reuses the first (fitting is deterministic, so the numbers
+are those of fitting again)."""
+
+
+def _head_key(model, train: TransitionView, calibration: TransitionView, seed: int, device: str,
+              epochs: int | None) -> str:
+    """Everything a fitted head depends on: the model's class, weights, buffers and read mode, both
+    views' store, records and history window, the seed, device and epochs."""
+    h = hashlib.sha256(f"{type(model).__qualname__}|{getattr(model, 'read_mode', '')}|{model.training}".encode())
+    for name, t in model.state_dict().items():
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    for view in (train, calibration):
+        h.update(f"{view.store.content_hash}|{view.window}|{view.k}".encode())
+        h.update(np.asarray(view.records, dtype=np.int64).tobytes())
+    h.update(f"{seed}|{device}|{epochs}".encode())
+    return h.hexdigest()
+
+
 def fit_head(model, train: TransitionView, calibration: TransitionView, seed: int, device: str = "cpu",
              epochs: int | None = None) -> DecisionHead:
-    """``model``'s decision head trained on ``train`` and calibrated on ``calibration`` (App. E)."""
-    cfg = DecisionConfig(seed=seed, **({} if epochs is None else {"epochs": epochs}))
-    head, _ = train_decision_head(*_features(model, train, device), cfg)
-    return calibrate(head, *_features(model, calibration, device))
+    """``model``'s decision head trained on ``train`` and calibrated on ``calibration`` (App. E);
+    a head this process fitted on the same inputs is returned again (``_HEADS``)."""
+    key = _head_key(model, train, calibration, seed, device, epochs)
+    if key not in _HEADS:
+        cfg = DecisionConfig(seed=seed, **({} if epochs is None else {"epochs": epochs}))
+        head, _ = train_decision_head(*_features(model, train, device), cfg)
+        _HEADS[key] = calibrate(head, *_features(model, calibration, device))
+    return _HEADS[key]
 
 
 def regret(model, train: TransitionView, calibration: TransitionView, val: TransitionView, seed: int,

@@ -1,11 +1,16 @@
-"""Offline decision scores: the App. E utility, regret, top-1 and pairwise accuracy."""
+"""Offline decision scores: the App. E utility, regret, top-1 and pairwise accuracy; fitted heads reused."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
+from pbbench.models import build_model
+from pbbench.protocols import decision
 from pbbench.protocols.decision import decision_metrics
+from pbdata.cli import main as pbdata_main
+from pbdata.dataset import TransitionView
+from pbdata.store import Store
 from pbdata.utility import utility
 
 
@@ -24,3 +29,30 @@ def test_metrics_regret_top1_pairwise():
     worst = decision_metrics(-util, util)
     assert worst["top1"] == 0.0 and worst["pairwise"] == 0.0
     assert worst["regret"] == pytest.approx(((0.5 - 0.1) + (1.0 - 0.0)) / 2)
+
+
+@pytest.fixture(scope="module")
+def decision_views(tmp_path_factory):
+    """Train, calibration and validation states of the smoke decision panel."""
+    out = tmp_path_factory.mktemp("dec") / "decision.zarr"
+    assert pbdata_main(["generate", "minislope", "--panel", "decision", "--scale", "smoke", "--out", str(out),
+                        "--no-progress"]) == 0
+    store = Store.open(out)
+    idx = store.index()
+    return [TransitionView(store, idx.index[idx["split"] == s].to_numpy(), window="recent", k=3)
+            for s in ("train", "calibration", "val")]
+
+
+def test_a_head_fitted_again_on_the_same_inputs_is_reused_with_the_same_scores(decision_views):
+    """The second fit of one model's head returns the first; its scores equal a fresh fit's exactly."""
+    train, calibration, val = decision_views
+    torch.manual_seed(0)
+    model = build_model("pilebelief")
+    decision._HEADS.clear()
+    fresh = decision.regret(model, train, calibration, val, seed=0, epochs=2)
+    head = decision.fit_head(model, train, calibration, seed=0, epochs=2)
+    assert decision.fit_head(model, train, calibration, seed=0, epochs=2) is head
+    assert decision.regret(model, train, calibration, val, seed=0, epochs=2) == fresh
+    torch.manual_seed(1)
+    assert decision.fit_head(build_model("pilebelief"), train, calibration, seed=0, epochs=2) is not head
+    assert decision.fit_head(model, train, calibration, seed=1, epochs=2) is not head
