@@ -34,12 +34,20 @@ batches of stage one leave an uneven split, and of the three-group updates of st
 three some hold no member of rank 0 and some only first scoops (no history) on one rank, the two
 zero-weight paths of ``ddp._Terms`` (``test_ddp_weights_equal_one_process_run`` checks both occur)."""
 TOLERANCE = 1e-4
-"""Largest |w_ddp - w_one| allowed on any weight. Float32 sums in another order differ by ~1e-7
-relative per update, and Adam's normalised step turns that into a full step where an element's
-gradient is near zero: here two of the 576 elements of PileBelief's ``response_mlp.2.weight`` move
-6.8e-6 apart between two one-process runs that differ only in the order of the rows inside each
-batch (measured), and the two-rank run ends 1.5e-5 from the one-process run there (every other
-weight within 7.3e-7). Each rank dividing by its own counts (the usual DDP mean) ends 5.0e-3 away."""
+"""|w_ddp - w_one| allowed on all but a few elements of a weight. Float32 sums in another order
+differ by ~1e-7 relative per update, and Adam's normalised step turns that into a full step where
+an element's gradient is near zero, so a few such elements can end up to ~lr x steps apart while
+every other weight stays within ~1e-5. Measured: on an AVX2 CPU two of the 576 elements of
+PileBelief's ``response_mlp.2.weight`` moved 6.8e-6 apart between two one-process runs that
+differed only in the order of the rows inside each batch, and the two-rank run ended 1.5e-5 from
+the one-process run; on an AVX-512 CPU (other kernels, other summation order) 3 of those 576 and
+4 of the 288 of ``response_mlp.0.weight`` end 4.0e-4 and 2.2e-4 apart, every other weight within
+7.0e-6. Each rank dividing by its own counts (the usual DDP mean) ends 5.0e-3 away."""
+OUTLIERS = 0.02
+"""Share of a weight's elements that may exceed ``TOLERANCE`` (the near-zero-gradient ones)."""
+OUTLIER_TOLERANCE = 1e-3
+"""|w_ddp - w_one| no element may exceed: a few Adam steps of lr 1e-3 at most, under the 5.0e-3 of
+the own-count divisor."""
 CROP_FIELDS = ("pre_height_m", "post_height_m", "pre_valid", "post_valid")
 """The per-record fields that make a record's memory (a crop each); the store's index is read whole."""
 
@@ -158,7 +166,7 @@ def test_ddp_weights_equal_one_process_run(store, tmp_path):
     assert ((p0[:, 0] == 0) | (p1[:, 0] == 0)).any()  # a rank without a member of a batch joins with zero gradient
     assert ((p0[:, 0] > 0) & (p0[:, 1] == 0)).any() or ((p1[:, 0] > 0) & (p1[:, 1] == 0)).any()  # rows, no history
 
-    worst = 0.0
+    worst, off = 0.0, {}
     for name, model in one.items():
         ckpt = load_checkpoint(tmp_path / "rank0" / name / "seed0" / "model.pt")[1]
         ref = torch.load(tmp_path / "one" / name / "seed0" / "model.pt", weights_only=False)
@@ -166,13 +174,17 @@ def test_ddp_weights_equal_one_process_run(store, tmp_path):
         assert ckpt["extra"]["train_records"] == ref["extra"]["train_records"] == len(view)
         for k, v in model.state_dict().items():
             assert torch.equal(w0[name][k], w1[name][k]) and torch.equal(ckpt["state_dict"][k], w0[name][k]), k
-            worst = max(worst, (w0[name][k].double() - v.double()).abs().max().item() if v.numel() else 0.0)
+            d = (w0[name][k].double() - v.double()).abs()
+            if v.numel():
+                worst = max(worst, d.max().item())
+                off[f"{name}.{k}"] = (d > TOLERANCE).double().mean().item()
         moved = max((model.state_dict()[k] - ref["state_dict"][k]).abs().max().item() for k in ref["state_dict"])
         assert moved == 0.0  # the one-process checkpoint is the returned model
         for a, b in zip(ckpt["extra"]["losses"], ref["extra"]["losses"]):  # the logged global losses
             assert a.keys() == b.keys() and all(abs(a[t] - b[t]) <= 1e-5 * max(1.0, abs(b[t])) for t in a)
     print(f"largest weight difference DDP vs one process: {worst:.2e}")
-    assert worst <= TOLERANCE
+    assert worst <= OUTLIER_TOLERANCE
+    assert max(off.values()) <= OUTLIERS, {k: v for k, v in off.items() if v > OUTLIERS}
     init = seeded_model("local", TrainConfig(**CONFIG)).prior.state_dict()
     assert max((one["local"].prior.state_dict()[k] - v).abs().max().item() for k, v in init.items()) > 100 * TOLERANCE
 
