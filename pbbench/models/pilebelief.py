@@ -128,7 +128,7 @@ class PileBelief(HistoryModel):
                       event_count: torch.Tensor) -> dict[str, torch.Tensor]:
         mem, tiles = self._write_static(memory, event)
         if self.cell is not None:
-            mem["state"] = self._update_state(memory["state"], self._tile_input(*tiles), tiles[-1], event.present)
+            mem["state"] = self.write_tiles(memory["state"], tiles, event.present)
         return mem
 
     def _write_static(self, memory: Mapping[str, torch.Tensor],
@@ -136,20 +136,24 @@ class PileBelief(HistoryModel):
         """The parameter-free part of a write: the FIFOs after ``event`` and, for the recursive variant,
         its tile evidence (mean and mean |dH| / 0.08, support fraction (B, 3, T, T), response features
         (B, 4), tile support (B, 1, T, T) bool; ``_tile_input`` stacks them)."""
-        p = event.present
+        items, tiles = self._register(event)
+        return self._push(memory, items, event.present), tiles
+
+    def _register(self, event: Event) -> tuple[dict[str, torch.Tensor], tuple[torch.Tensor, ...] | None]:
+        """``event``'s FIFO items (B, 1, ...) by memory key and, for the recursive variant, its tile evidence."""
         dH, sup = world_grid.register(event.deformation_m[:, None], event.valid, event.transform)  # (B, 1, W, W)
         # per-tile sums kept beside the map so the TopK reader never scans the whole world
         count = world_grid.tile_pool(sup.to(dH.dtype))  # (B, 1, T, T)
         abs_sum = world_grid.tile_pool(dH.abs())
-        mem = {
-            "deformation_m": fifo_push(memory["deformation_m"], dH, p),
-            "support": fifo_push(memory["support"], sup, p),
-            "tile_abs_sum_m": fifo_push(memory["tile_abs_sum_m"], abs_sum, p),
-            "tile_count": fifo_push(memory["tile_count"], count, p),
-            "responses": fifo_push(memory["responses"], event.outcome[:, None], p),
-            "responses_measured": fifo_push(memory["responses_measured"], event.outcome_measured[:, None], p),
-        }
-        return mem, (None if self.cell is None else self._tile_features(dH, count, event))
+        items = {"deformation_m": dH, "support": sup, "tile_abs_sum_m": abs_sum, "tile_count": count,
+                 "responses": event.outcome[:, None], "responses_measured": event.outcome_measured[:, None]}
+        return items, (None if self.cell is None else self._tile_features(dH, count, event))
+
+    @staticmethod
+    def _push(memory: Mapping[str, torch.Tensor], items: Mapping[str, torch.Tensor],
+              present: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The FIFOs of ``memory`` with ``items`` appended on rows where ``present`` (B,)."""
+        return {k: fifo_push(memory[k], v, present) for k, v in items.items()}
 
     def _update_state(self, h: torch.Tensor, x: torch.Tensor, tile_sup: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         """One recurrent update of state ``h`` with tile features x (B, 7, T, T) where supported and present."""
@@ -209,24 +213,62 @@ class PileBelief(HistoryModel):
         ``static_reads``'s keys for the belief after them, plus each event's tile evidence for the
         ConvGRU: ``event_maps`` (B, K, 3, T, T), ``event_responses`` (B, K, 4), ``event_support``
         (B, K, 1, T, T) bool and ``event_present`` (B, K) bool. ``_encode_reads`` runs the state on
-        them with the same operations as a write. None for the non-recursive variant."""
+        them with the same operations as a write. For rollout exposure (``latest_reads``,
+        ``write_latest``), of the belief before each row's latest present event: ``latest_evidence``
+        (B, E, A, L) read at that event's crop, ``latest_responses`` (B, 12), ``latest_has_history`` (B,)
+        and ``kept_<key>``, each memory FIFO but its oldest entry (what pushing the latest event keeps).
+        None for the non-recursive variant."""
         if self.cell is None:
             return None
         B, device = obs.height_m.shape[0], obs.height_m.device
         memory = {k: v for k, v in self._init_memory(B, device).items() if k != "state"}
+        before = dict(memory)  # the FIFOs before each row's latest event
+        present = torch.stack([e.present for e in events], 1)  # (B, K)
+        last = present.long().cumsum(1).argmax(1)  # (B,) slot of the latest event
         count = torch.zeros(B, dtype=torch.int64, device=device)
+        count_before = count
         tiles = []
-        for event in events:
-            memory, t = self._write_static(memory, event)
+        for k, event in enumerate(events):
+            items, t = self._register(event)
+            memory = self._push(memory, items, event.present)
+            early = event.present & (last > k)
+            before = self._push(before, items, early)
             tiles.append(t)
             count = count + event.present.long()
+            count_before = count_before + early.long()
         belief = Belief(count, torch.zeros_like(count), memory)
         q = response_features(memory["responses"], memory["responses_measured"])  # (B, 3, 4)
+        rows = torch.arange(B, device=device)
+        transform = torch.stack([e.transform for e in events], 1)[rows, last]  # (B, 3) of the latest event
+        prev = Belief(count_before, torch.zeros_like(count), before)
+        q_prev = response_features(before["responses"], before["responses_measured"])
         return {"evidence": self.evidence(belief, obs.transform) / DELTA_SCALE_M, "responses": q.flatten(1),
                 "has_history": self.has_history(belief),
                 **{f"event_{k}": torch.stack([t[j] for t in tiles], 1)
                    for j, k in enumerate(("maps", "responses", "support"))},
-                "event_present": torch.stack([e.present for e in events], 1)}
+                "event_present": present,
+                "latest_evidence": self.evidence(prev, transform) / DELTA_SCALE_M,
+                "latest_responses": q_prev.flatten(1), "latest_has_history": self.has_history(prev),
+                **{f"kept_{k}": v[:, 1:] for k, v in before.items()}}
+
+    def latest_reads(self, reads: Mapping[str, torch.Tensor], state: torch.Tensor, obs: Obs) -> dict[str, torch.Tensor]:
+        """``predict_normalised``'s reads of the belief before each row's latest event at its crop ``obs``:
+        the cached ``latest_*`` of ``event_reads`` and the recurrent ``state`` after the earlier events."""
+        return {"evidence": torch.cat([reads["latest_evidence"], self._read_state(state, obs)], 1),
+                "responses": reads["latest_responses"], "has_history": reads["latest_has_history"]}
+
+    def write_latest(self, reads: Mapping[str, torch.Tensor],
+                     event: Event) -> tuple[dict[str, torch.Tensor], tuple[torch.Tensor, ...]]:
+        """``_write_static`` of each row's latest ``event`` (present on every row) onto the FIFOs before
+        it (the cached ``kept_*``; the oldest entry, which the push drops, reads as 0)."""
+        B = event.present.shape[0]
+        memory = {k[len("kept_"):]: torch.cat([v.new_zeros(B, 1, *v.shape[2:]), v], 1)
+                  for k, v in reads.items() if k.startswith("kept_")}
+        return self._write_static(memory, event)
+
+    def write_tiles(self, state: torch.Tensor, tiles: tuple[torch.Tensor, ...], present: torch.Tensor) -> torch.Tensor:
+        """The learned part of a write: the recurrent ``state`` after an event of tile evidence ``tiles``."""
+        return self._update_state(state, self._tile_input(*tiles), tiles[-1], present)
 
     def _encode_reads(self, reads: Mapping[str, torch.Tensor], obs: Obs, action: torch.Tensor,
                       local: LocalOutput) -> tuple[torch.Tensor, torch.Tensor]:
@@ -235,9 +277,8 @@ class PileBelief(HistoryModel):
             B = x.shape[0]
             h = self._init_memory(B, x.device)["state"]
             for k in range(reads["event_maps"].shape[1]):
-                sup = reads["event_support"][:, k]
-                h = self._update_state(h, self._tile_input(reads["event_maps"][:, k], reads["event_responses"][:, k], sup),
-                                       sup, reads["event_present"][:, k])
+                h = self.write_tiles(h, tuple(reads[f"event_{j}"][:, k] for j in ("maps", "responses", "support")),
+                                     reads["event_present"][:, k])
             x = torch.cat([x, self._read_state(h, obs)], 1)
         z_map = conv_nhwc(self.spatial_cnn, x.permute(0, 2, 3, 1).contiguous())  # (B, A, L, 24)
         return z_map, self.response_mlp(reads["responses"])  # (B, A, L, 24), (B, 24)

@@ -129,7 +129,8 @@ def _history_rates(model, data, cfg, seconds: float, device: str) -> tuple[np.nd
 
     def stage_three() -> None:
         model.set_read_mode("sparse")
-        rollout_step(model, batch, opt, cfg, cache.local_rows(idx), cache.local_rows(idx, last=True))
+        rollout_step(model, batch, opt, cfg, cache.local_rows(idx), cache.local_rows(idx, last=True),
+                     cache.read_rows(idx, "sparse") if model.has_event_reads else None)
 
     return tuple(np.array([*_rate(step, len(data), seconds, device), step_flops(step) / len(data)])
                  for step in (stage_two, stage_three))

@@ -11,7 +11,8 @@ Weight decay 1e-4, gradient-norm clip 5, identical budgets for every history mod
 ``TrainConfig`` defaults); the loss is ``losses.loss_terms``. While the prior is frozen its
 outputs, and PileBelief's parameter-free evidence reads of measured histories (for the recursive
 variant also the parameter-free part of every write: registration and tile evidence, so stage
-two runs only its ConvGRU), are computed once per record and reused every epoch (``FrozenCache``). ``train_models`` runs the stages for
+two runs only its ConvGRU and stage three registers only the imagined latest event), are computed
+once per record and reused every epoch (``FrozenCache``). ``train_models`` runs the stages for
 a config; ``load_or_train`` reuses their checkpoints when the same data and config made them.
 With ``TrainConfig.ddp_world_size`` > 1 each stage runs in that many processes (``ddp.Shard``):
 each rank holds its own shard of the records (``ddp.owners``), draws the same global batches as
@@ -47,6 +48,9 @@ from pbbench.train.losses import loss_terms
 from pbdata.dataset import TransitionView
 from pbdata.store import Store
 
+SHARED = ("event_", "kept_")
+"""Prefixes of ``event_reads`` keys that do not depend on the read mode (``FrozenCache`` keeps them once)."""
+
 
 class FrozenCache:
     """Per-row tensors of gradient-free work: frozen-prior outputs and static reads.
@@ -55,7 +59,8 @@ class FrozenCache:
     latest history event (rollout stage); ``reads[mode]``: the model's ``static_reads`` of
     the measured history for read mode "dense" / "sparse", or for a model with learned writes
     (the recursive PileBelief) its ``event_reads``: the parameter-free part of every write, so
-    stage two runs only the recurrent cell on them.
+    stage two runs only the recurrent cell on them, and stage three (``exposed_belief``) also
+    registers only each row's imagined latest event.
     """
 
     def __init__(self, model: WorldModel, data: TensorData, chunk: int = 128, reads: bool = True):
@@ -78,17 +83,17 @@ class FrozenCache:
                     events = events_from_batch(batch)
                     for m in ("dense", "sparse"):
                         model.set_read_mode(m)
-                        # the per-event tiles do not depend on the read mode: kept once, for both
+                        # the per-event tiles and FIFOs do not depend on the read mode: kept once, for both
                         r = model.event_reads(obs, events)
-                        parts[m].append(r if m == "dense" else {k: v for k, v in r.items() if not k.startswith("event_")})
+                        parts[m].append(r if m == "dense" else {k: v for k, v in r.items() if not k.startswith(SHARED)})
         model.set_read_mode(mode)
         self.local = {f: torch.cat([getattr(p, f) for p in parts["local"]]) for f in LocalOutput._fields}
         self.last_local = {f: torch.cat([getattr(p, f) for p in parts["last_local"]]) for f in LocalOutput._fields}
         for m in ("dense", "sparse"):
             if parts[m] and parts[m][0] is not None:
                 self.reads[m] = {k: torch.cat([p[k] for p in parts[m]]) for k in parts[m][0]}
-        if "dense" in self.reads:  # shared, not copied (recursive models' per-event tiles)
-            self.reads["sparse"] |= {k: v for k, v in self.reads["dense"].items() if k.startswith("event_")}
+        if "dense" in self.reads:  # shared, not copied (recursive models' per-event tiles and FIFOs)
+            self.reads["sparse"] |= {k: v for k, v in self.reads["dense"].items() if k.startswith(SHARED)}
 
     @staticmethod
     def _take(d: Mapping[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torch.Tensor]:
@@ -211,23 +216,90 @@ def exposed_events(model: WorldModel, batch: Mapping[str, torch.Tensor],
     return out, belief
 
 
+def exposed_belief(model: WorldModel, batch: Mapping[str, torch.Tensor], reads: Mapping[str, torch.Tensor],
+                   last_local: LocalOutput | None = None) -> Belief:
+    """The belief ``rollout_terms`` predicts from, for a model with learned writes and cached
+    ``event_reads`` of the batch's measured history (the recursive PileBelief): ``exposed_events``
+    then the tracked ``write_events``, with the same operations in the same order on the same
+    values, so the same belief bit for bit. The parameter-free work of the measured events
+    (registration, tile evidence, the reads before each row's latest event) comes from ``reads``;
+    only each row's imagined latest event is registered, once."""
+    events = events_from_batch(batch)
+    mask = batch["hist_mask"].bool()
+    last = mask.long().cumsum(1).argmax(1)  # (B,) slot of the latest event
+    has = mask.any(1)
+    B, device = mask.shape[0], mask.device
+    tiles = [tuple(reads[f"event_{j}"][:, k] for j in ("maps", "responses", "support")) for k in range(len(events))]
+    empty = model.init_belief(B, device, track_height=False).memory
+    memory = {k: v for k, v in empty.items() if k != "state"}  # the FIFOs after all events, filled row by row
+    latest = [k for k in reads if k.startswith(("latest_", "kept_"))]
+    with torch.no_grad():  # exposed_events' loop: each row's latest event predicted from its earlier ones
+        state = empty["state"]
+        for k, ev in enumerate(events):
+            rows = torch.nonzero(has & (last == k))[:, 0]
+            if len(rows):
+                every = len(rows) == len(last)
+                sub = ev if every else Event(*(t[rows] for t in ev))
+                local = last_local
+                if last_local is not None and not every:
+                    local = LocalOutput(*(t[rows] for t in last_local))
+                r = {n: reads[n] if every else reads[n][rows] for n in latest}
+                obs = Obs(sub.height_m, sub.valid, sub.transform)
+                delta, outcome_norm, _ = model.predict_normalised(
+                    obs, sub.action, None, local, model.latest_reads(r, state if every else state[rows], obs))
+                imagined = sub._replace(deformation_m=torch.where(sub.valid, delta, torch.zeros_like(delta)),
+                                        outcome=model.prior.denormalise(outcome_norm),
+                                        outcome_measured=torch.ones_like(sub.outcome_measured))
+                mem, t = model.write_latest(r, imagined)
+                if every:
+                    memory, tiles[k] = mem, t
+                else:
+                    for n, v in memory.items():
+                        memory[n] = v.clone()
+                        memory[n][rows] = mem[n]
+                    tiles[k] = tuple(_put_rows(a, rows, b) for a, b in zip(tiles[k], t))
+            if bool((last > k).any()):
+                state = model.write_tiles(state, tiles[k], ev.present)
+    state = empty["state"]
+    for k, ev in enumerate(events):  # write_events' loop, tracked: the learned part of every write
+        state = model.write_tiles(state, tiles[k], ev.present)
+    n = sum(e.present.long() for e in events)
+    zeros = torch.zeros(B, dtype=torch.int64, device=device)
+    return Belief(zeros + n, zeros.clone(), {**memory, "state": state})
+
+
+def _put_rows(full: torch.Tensor, rows: torch.Tensor, part: torch.Tensor) -> torch.Tensor:
+    """A copy of ``full`` with rows ``rows`` replaced by ``part``."""
+    out = full.clone()
+    out[rows] = part
+    return out
+
+
 def rollout_terms(model: WorldModel, batch: Mapping[str, torch.Tensor], cfg: TrainConfig,
                   local: LocalOutput | None = None, last_local: LocalOutput | None = None,
+                  reads: Mapping[str, torch.Tensor] | None = None,
                   counts: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-    """Stage-three loss terms: the latest history event is the model's own detached prediction."""
-    events, belief = exposed_events(model, batch, last_local)
-    if model.learned_writes:  # the history encoding needs gradients: write again, tracked
-        belief = model.init_belief(batch["height_m"].shape[0], batch["height_m"].device, track_height=False)
-        belief = model.write_events(belief, events)
+    """Stage-three loss terms: the latest history event is the model's own detached prediction.
+
+    reads: optional cached ``event_reads`` of the batch (a model with learned writes; ``exposed_belief``)."""
+    if reads is not None and model.learned_writes:
+        belief = exposed_belief(model, batch, reads, last_local)
+    else:
+        events, belief = exposed_events(model, batch, last_local)
+        if model.learned_writes:  # the history encoding needs gradients: write again, tracked
+            belief = model.init_belief(batch["height_m"].shape[0], batch["height_m"].device, track_height=False)
+            belief = model.write_events(belief, events)
     delta, outcome_norm, _ = model.predict_normalised(obs_from_batch(batch), batch["action"], belief, local)
     return loss_terms(delta, outcome_norm, batch, model.prior, cfg, counts)
 
 
 def rollout_step(model: WorldModel, batch: Mapping[str, torch.Tensor], opt: torch.optim.Optimizer,
                  cfg: TrainConfig, local: LocalOutput | None = None,
-                 last_local: LocalOutput | None = None, shard: Shard | None = None) -> dict[str, float]:
-    """One stage-three update: the latest history event is the model's own detached prediction."""
-    terms = _run_terms(rollout_terms, model, batch, cfg, shard, local, last_local)
+                 last_local: LocalOutput | None = None, reads: Mapping[str, torch.Tensor] | None = None,
+                 shard: Shard | None = None) -> dict[str, float]:
+    """One stage-three update: the latest history event is the model's own detached prediction
+    (caches optional; ``reads``: a learned-writes model's cached ``event_reads``)."""
+    terms = _run_terms(rollout_terms, model, batch, cfg, shard, local, last_local, reads)
     _optimise(terms["total"], model.residual_parameters(), opt, cfg)
     return _report(terms, shard)
 
@@ -351,7 +423,8 @@ def train_history(name: str, prior: LocalPrior, data: TensorData,
             idx = torch.as_tensor(data.batch_rows(b), device=cfg.device)
             local = cache.local_rows(idx) if cache else None
             last = cache.local_rows(idx, last=True) if cache else None
-            rows.append(rollout_step(model, data.rows(idx), opt, cfg, local, last, shard))
+            reads = cache.read_rows(idx, "sparse") if cache and model.has_event_reads else None
+            rows.append(rollout_step(model, data.rows(idx), opt, cfg, local, last, reads, shard))
         history.append(_mean(rows))
         _log(cfg, name, "rollout", epoch, n, history[-1], t0)
     model.eval()

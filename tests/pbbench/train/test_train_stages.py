@@ -21,6 +21,7 @@ from pbbench.train import (
     load_or_train,
     loss_terms,
     residual_step,
+    rollout_step,
     seeded_model,
     stages,
     train_history,
@@ -127,6 +128,40 @@ def test_cached_event_reads_of_the_recursive_model_give_the_identical_update(mem
     for (t0, p0, n0), (t1, p1, n1) in (results[:2], results[2:]):
         assert t0 == t1 and n0 == n1 > 0
         assert all(torch.equal(a, b) for a, b in zip(p0, p1))
+
+
+@pytest.mark.parametrize("memory", ["spatial", "global"])
+@pytest.mark.parametrize("raw_events", [1, 3])
+def test_cached_event_reads_of_the_recursive_model_give_the_identical_rollout_update(memory, raw_events, data,
+                                                                                      trained_local):
+    """A recursive PileBelief's stage-three update from cached event reads (only each row's imagined
+    latest event registered) equals, bit for bit, the one that writes every event twice, in both read
+    modes; on a batch whose rows end their histories at different slots and one where all share it."""
+    local, _ = trained_local
+    cfg = TrainConfig()
+    config = {"recursive": True, "raw_events": raw_events, "memory": memory}
+    cache = FrozenCache(build_model("pilebelief", local.prior, config), data)
+    assert cache.reads["sparse"]["kept_deformation_m"] is cache.reads["dense"]["kept_deformation_m"]  # kept once
+    mask = data.rows(np.arange(len(data)))["hist_mask"].bool()
+    last = mask.long().cumsum(1).argmax(1)
+    same = torch.nonzero(mask.any(1) & (last == last.max()))[:, 0][:8]  # every row's latest event in one slot
+    batches = [torch.arange(16), same]
+    assert len(torch.unique(last[batches[0]])) > 1 and len(same) > 1
+    for idx in batches:
+        for mode in ("dense", "sparse"):
+            results = []
+            for cached in (False, True):
+                torch.manual_seed(0)
+                m = build_model("pilebelief", local.prior, config)
+                m.freeze_prior()
+                m.set_read_mode(mode)
+                opt = torch.optim.AdamW(m.residual_parameters(), lr=1e-3)
+                terms = [rollout_step(m, data.rows(idx), opt, cfg, cache.local_rows(idx), cache.local_rows(idx, last=True),
+                                      cache.read_rows(idx, mode) if cached else None) for _ in range(2)]
+                results.append((terms, [p.detach().clone() for p in m.residual_parameters()], m.recurrent_updates))
+            (t0, p0, n0), (t1, p1, n1) = results
+            assert t0 == t1 and n0 == n1 > 0
+            assert all(torch.equal(a, b) for a, b in zip(p0, p1))
 
 
 def test_rollout_exposure_replaces_only_the_latest_event(data, trained_local):
