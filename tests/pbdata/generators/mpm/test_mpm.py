@@ -115,8 +115,8 @@ def newton_ok():
 @pytest.fixture(scope="module")
 def scooped(newton_ok):
     """One complete scoop on the tiny scene (shared by the slow tests below)."""
-    from pbdata.generators.mpm.segment import build_scene, scene_seed
     from pbdata.generators.mpm.controller import draw_scoop
+    from pbdata.generators.mpm.segment import build_scene, scene_seed
     from pbdata.schema import CropGrid
 
     cfg = _tiny_cfg()
@@ -206,10 +206,10 @@ def test_scene_config_rejects_bad_tolerance():
 @pytest.mark.slow
 def test_active_region_holds_the_shell_still(newton_ok):
     """Keep kinematic-ring particles at rest and inactive ones untouched during a scoop."""
-    from pbdata.generators.mpm.segment import build_scene, scene_seed
     from pbdata.generators.mpm.config import ActiveConfig
     from pbdata.generators.mpm.controller import draw_scoop
     from pbdata.generators.mpm.scene import DYNAMIC, INACTIVE, KINEMATIC
+    from pbdata.generators.mpm.segment import build_scene, scene_seed
     from pbdata.schema import CropGrid
 
     cfg = dataclasses.replace(_tiny_cfg(), active=ActiveConfig(margin_m=0.2, shell_m=0.2, watch_m=0.15))

@@ -57,8 +57,8 @@ def test_two_scenes_settle_in_one_model_each_on_its_own(newton_ok):
     """Settle two tiny piles in one model: each in its own tile and frame, its floor carrying its
     own M g, its bucket its own collider, its masses counted from its own particles; a frozen
     scene stays exactly still while the other steps."""
-    from pbdata.generators.mpm.segment import _scene_spec, build_batch, scene_seed
     from pbdata.generators.mpm.scene import DYNAMIC, INACTIVE
+    from pbdata.generators.mpm.segment import _scene_spec, build_batch, scene_seed
     from pbdata.generators.mpm.sim import MpmScene
 
     cfg = _two_scene_cfg()
