@@ -103,7 +103,11 @@ def device_name(device: str) -> str:
         import torch
 
         return torch.cuda.get_device_name(torch.device(device))
-    return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)"
+    import torch
+
+    # torch's kernels differ by vector width (AVX2 / AVX512): trained numbers differ between them
+    return f"cpu ({platform.processor() or platform.machine()}, {os.cpu_count()} cores, " \
+           f"{torch.backends.cpu.get_cpu_capability()} kernels)"
 
 
 def output_dir(scale: str) -> Path:
