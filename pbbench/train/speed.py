@@ -75,7 +75,6 @@ def conv_ceiling(device: str, seconds: float, batch_size: int = 64, width: int =
     channels last) on (batch_size, 5, 33, 25), forward and backward (input without gradient, as
     in training), no activations, loss or optimiser; ``matmul``: (n, n) @ (n, n) fp32.
     """
-    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         convs = channels_last(nn.Sequential(*(nn.Conv2d(i, o, 3, padding=1) for i, o in
@@ -86,19 +85,9 @@ def conv_ceiling(device: str, seconds: float, batch_size: int = 64, width: int =
     def conv_step() -> None:
         convs(x).sum().backward()
 
-    out = {}
-    for name, step in (("conv", conv_step), ("matmul", lambda: a @ b)):
-        flops = step_flops(step)
-        for _ in range(2):
-            step()
-        sync()
-        n, t0 = 0, time.perf_counter()
-        while n < 3 or time.perf_counter() - t0 < seconds:
-            step()
-            n += 1
-        sync()
-        out[name] = flops * n / (time.perf_counter() - t0) / 1e9
-    return out
+    # _rate with one "sample" a call: calls per wall second
+    return {name: step_flops(step) * _rate(step, 1, seconds, device)[0] / 1e9
+            for name, step in (("conv", conv_step), ("matmul", lambda: a @ b))}
 
 
 def _put(out: dict, device: str, ceiling_gflop_per_s: float, name: str, stage: str, wall: float, cpu: float,

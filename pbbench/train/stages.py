@@ -254,9 +254,7 @@ def exposed_belief(model: WorldModel, batch: Mapping[str, torch.Tensor], reads: 
                 if every:
                     memory, tiles[k] = mem, t
                 else:
-                    for n, v in memory.items():
-                        memory[n] = v.clone()
-                        memory[n][rows] = mem[n]
+                    memory = {n: _put_rows(v, rows, mem[n]) for n, v in memory.items()}
                     tiles[k] = tuple(_put_rows(a, rows, b) for a, b in zip(tiles[k], t))
             if bool((last > k).any()):
                 state = model.write_tiles(state, tiles[k], ev.present)
